@@ -476,3 +476,91 @@ def test_small_fault_bounds_with_a_weak_wv_on_the_boundary(seed):
             alloc = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, mode=mode, warm_start=warm,
                                     u_min=u_min)
             check(alloc, B, s, lo, hi, W_v, taus)
+
+
+def _bits(values):
+    return np.array(values, dtype=float).view(np.int64)
+
+
+@pytest.mark.parametrize('n', [3, 4, 5, 6])
+def test_batch_maps_give_the_scalar_rows_bit_for_bit(n):
+    """closed_form.batch_sets (every set at once) against its scalar definition, every pattern.
+
+    Rows in physical units, random fault weights, a dead thruster, W_v full (both sides of
+    Phi): each pattern's rows from the state's batch equal python_rows bit for bit (the batch
+    is an optimisation of the scalar code, not an approximation), and the batch serves the
+    same patterns as the scalar code does.
+    """
+    rng = np.random.default_rng(211 + n)
+    served = 0
+    for trial in range(6):
+        B, u_min = layout(n, rng, yaw_factor=1000.0 if trial == 1 else 1.0)
+        s = rng.uniform(0.2, 1.0, n)
+        if trial >= 3 and n > 3:
+            s[rng.integers(n)] = 0.0
+        Wq, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        W_v = None if trial % 2 else Wq @ np.diag([1.0, 0.5, 0.1]) @ Wq.T
+        state = HybridAllocator(B=B, fault_bounds=s, u_min=u_min, W_v=W_v)._state
+        for inside in (True, False):
+            for key in state._keys:
+                want = state.python_rows(key, inside)
+                ok = state._sets[inside or state._identity_W][4][
+                    state._free_id[state._index[key]]]
+                assert bool(ok) == (want is not None), (key, inside)
+                if want is None:
+                    continue
+                served += 1
+                got = state.coefficients(key, inside)
+                assert np.array_equal(_bits(got), _bits(want)), (trial, key, inside)
+    assert served > 6 * 3 ** (n - 1)
+
+
+def test_batch_maps_leave_dependent_free_sets_to_the_svd_batch():
+    """Two parallel thrusters: a pair or triple holding both is the SVD batch's; still exact."""
+    rng = np.random.default_rng(223)
+    B, u_min = layout(5, rng)
+    B[:, 3] = -0.5 * B[:, 1]
+    alloc = HybridAllocator(B=B, u_min=u_min)
+    state = alloc._state
+    ok = state._sets[True][4]
+    both = [m for m in range(1 << 5) if m >> 1 & 1 and m >> 3 & 1]
+    assert not any(ok[m] for m in both if bin(m).count('1') <= 3)
+    assert all(ok[m] for m in both if bin(m).count('1') > 3)
+    lo, hi = np.array(state.lo), np.array(state.hi)
+    for tau in rng.uniform(-1.2, 1.2, (40, 3)) * np.abs(B).sum(axis=1):
+        r = alloc.allocate(tau)
+        ref = exact_box(tau, B, lo, hi)
+        np.testing.assert_allclose(r.u, ref, atol=1e-7)
+
+
+@pytest.mark.parametrize('n', [4, 6])
+def test_warm_step_gives_what_the_full_path_gives(n):
+    """The warm start's shortcut (no pseudoinverse, no gauge) against the full path.
+
+    A smooth trajectory in and out of Phi: with warm_step switched off every call takes the
+    full path; both give the same u to round-off and the same setpoints, and the region
+    differs at most within round-off of dPhi.
+    """
+    rng = np.random.default_rng(227 + n)
+    B, u_min = layout(n, rng)
+    k = np.arange(3000) * 0.01
+    ext = np.abs(B).sum(axis=1)
+    taus = 1.3 * ext * np.stack([np.sin(0.7 * k), np.sin(0.5 * k + 1.0),
+                                 np.sin(0.3 * k + 2.0)], axis=1)
+    fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    full._state.warm_step = lambda *args: None
+    shortcut = 0
+    for tau in taus:
+        st = fast._state
+        taken = st.warm_step(*(np.array(fast._row_scale) * tau).tolist(),
+                             float(np.abs(np.array(fast._row_scale) * tau).max()),
+                             fast._warm) if fast._warm is not None else None
+        shortcut += taken is not None
+        a, b = fast.allocate(tau), full.allocate(tau)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+        assert a.setpoints.tolist() == b.setpoints.tolist()
+        if a.region != b.region:
+            assert abs(fast._state.gauge(*(np.array(fast._row_scale) * tau).tolist())[0]
+                       - 1.0) < 1e-9
+    assert shortcut > len(taus) // 2

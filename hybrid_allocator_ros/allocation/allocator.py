@@ -221,7 +221,8 @@ class HybridAllocator:
         conditioning makes an exact allocation impossible; the state in force is then kept.
         """
         s = _check_fault_bounds(fault_bounds, self.n)
-        key = tuple(s.tolist())
+        sl = s.tolist()
+        key = tuple(sl)
         state = self._states.get(key)
         if state is None:
             t_start = time.perf_counter()
@@ -238,7 +239,7 @@ class HybridAllocator:
             self._warm = None
         self._state = state
         self._fault_bounds = s
-        self._alive = tuple(x > DEAD_BOUND for x in s)
+        self._alive = tuple(x > DEAD_BOUND for x in sl)
 
     @property
     def fault_bounds(self):
@@ -302,8 +303,21 @@ class HybridAllocator:
         t2 *= d2
         tn = max(abs(t0), abs(t1), abs(t2))
         st = self._state
+        warm = self._warm
+        if warm is not None and not self._approximate and st.gauge:
+            r = st.warm_step(t0, t1, t2, tn, warm)
+            if r is not None:
+                ua, inside = r
+                key = warm[1]
+                self._warm = (ua, key, warm[2], warm[3])
+                u = st.expand(ua) if st.dead else ua
+                return AllocationResult(
+                    u, self._setpoints(*u), 0,
+                    'outside' if not inside else
+                    'pseudoinverse' if key == st.free_key else 'fixed_point', self._B_rows)
         iterations = 0
         key = None
+        inner, f = True, None
         g = st.gauge(t0, t1, t2)[0] if self._approximate and st.gauge else 0.0
         if g > 1.0 + TOL_GAUGE:
             if self.mode == 'truncation':
@@ -314,19 +328,20 @@ class HybridAllocator:
                 t1 /= g
                 t2 /= g
                 tn /= g
-                ua, iterations, key, _ = st.solve(t0, t1, t2, tn, self._warm,
-                                                  self.max_iterations, self.tol)
+                ua, iterations, key, _, inner, f = st.solve(t0, t1, t2, tn, warm,
+                                                            self.max_iterations, self.tol)
             region = 'outside'
         else:
-            ua, iterations, key, inside = st.solve(t0, t1, t2, tn, self._warm,
-                                                   self.max_iterations, self.tol)
+            ua, iterations, key, inside, inner, f = st.solve(t0, t1, t2, tn, warm,
+                                                             self.max_iterations, self.tol)
             if inside is None:
                 inside = not st.off_range(t0, t1, t2, tn) and \
                     _residual(st.B_rows, ua, t0, t1, t2) <= 1e3 * REL * (tn + st.extent)
             region = ('outside' if not inside else
                       'pseudoinverse' if key == st.free_key else 'fixed_point')
         if self.warm_start:
-            self._warm = None if key is None else (ua, key)
+            # The rows side (outer: W_v rows, with the facet that proves it) for warm_step.
+            self._warm = None if key is None else (ua, key, not inner, f)
         u = st.expand(ua) if st.dead else ua
         return AllocationResult(u, self._setpoints(*u), iterations, region, self._B_rows)
 
@@ -405,6 +420,6 @@ def _check_fault_bounds(fault_bounds, n):
     if s.shape != (n,):
         raise ValueError(f'fault_bounds must be {n} values (one per thruster), got shape '
                          f'{s.shape}: {fault_bounds!r}')
-    if not np.all(np.isfinite(s)) or np.any(s < 0.0) or np.any(s > 1.0):
+    if not ((s >= 0.0) & (s <= 1.0)).all():       # NaN fails both
         raise ValueError(f'fault_bounds must be in [0, 1] each, got {s.tolist()}')
     return s

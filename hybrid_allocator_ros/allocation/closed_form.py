@@ -1,11 +1,14 @@
 """A saturation pattern's closed form and certificate rows in plain Python floats.
 
-The rows are the ones solver.py describes (codegen.py gives their layout); here they are built
-for one pattern at a time, with 3 x 3 (or 2 x 2) algebra on Python floats: a few microseconds,
-no BLAS, so the same bits on every CPU. A fault state therefore costs almost nothing until a
-pattern is used, and each pattern costs little when first used. What depends on B alone (the
-rank and conditioning of every set of columns, the facet normals of Phi) is in ``Layout``,
-computed once per allocator.
+The rows are the ones solver.py describes (codegen.py gives their layout). Here they are
+defined for one free set and one pattern at a time, with 3 x 3 (or 2 x 2) algebra on Python
+floats: no BLAS, so the same bits on every CPU. ``batch_sets`` (end of the module) computes the
+free sets' maps of a fault state all at once with NumPy element-wise operations in the same
+order, which round alike: the same bits as the scalar code (tested), in a fraction of its time.
+So a fault state holds every free set's maps from the start, and a pattern met for the first
+time costs only ``pattern_rows``. What depends on B alone (the rank and conditioning of every
+set of columns, the facet normals of Phi, the weight-free part of the short sets) is in
+``Layout``, computed once per allocator.
 
 Free sets that are rank-deficient (parallel thrusters) or whose normal matrix is not well
 conditioned (``PY_COND_MAX``) are left to the NumPy batch in solver.py (an SVD per set).
@@ -47,6 +50,13 @@ class Layout:
         self.cols = [tuple(c) for c in B.T.tolist()]
         #: ls_set_maps per (free set mask, W_v = I): shared by every fault state.
         self.ls_cache = {}
+        #: _ls_arrays per W_v side: the same, stacked for the batch.
+        self.ls_arrays = {}
+        #: _set_table per alive set, _ls_table per (alive set, W_v side).
+        self.set_tables = {}
+        self.ls_tables = {}
+        #: solver._facets per alive set.
+        self.facets = {}
         # Facet normals in Python floats (no BLAS): the gauge, and so the scaling mode's
         # alpha, round alike on every CPU.
         self.pairs, self.normals, self.proj = [], [], []
@@ -98,56 +108,31 @@ def _vecmat(x, M):
 
 
 def free_set_maps(free, cols, w, Q, absQ):
-    """Return what a free set contributes to every pattern that has it (see ``pattern_rows``).
+    """Return what a free set of rank 3 contributes to every pattern that has it.
 
-    (K, Ka, G, Ga, M, Ma): per free thruster j its closed-form row K_j (uf = K t', t' = tau
-    minus the saturated thrusters' wrench) and |K_j|; per other thruster i the unsigned stage-1
-    gradient row b_i^T Q R and the stage-2 multiplier row b_i^T E K (nu = E K t'), each with
-    its magnitude row (absolute values through the same products).
+    (K, Ka, G, Ga, M, Ma) as ``pattern_rows`` takes them: per free thruster j its closed-form
+    row K_j (uf = K t', t' = tau minus the saturated thrusters' wrench) and |K_j|; per other
+    thruster i the unsigned stage-1 gradient row b_i^T Q R (zero: no residual) and the stage-2
+    multiplier row b_i^T E K (nu = E K t'), each with its magnitude row (absolute values
+    through the same products). Sets short of R^3: ``ls_set_maps`` and ``ls_state_maps``.
     """
     n = len(cols)
-    if len(free) >= 3:
-        # Rank 3: uf = W_F^-1 B_F^T M^-1 t', M = B_F W_F^-1 B_F^T (eq. 13); zero residual;
-        # nu = -M^-1 t' (the stage-2 multiplier of B u = tau).
-        m00 = m01 = m02 = m11 = m12 = m22 = 0.0
-        for j in free:
-            b0, b1, b2 = cols[j]
-            iw = 1.0 / w[j]
-            m00 += b0 * b0 * iw
-            m01 += b0 * b1 * iw
-            m02 += b0 * b2 * iw
-            m11 += b1 * b1 * iw
-            m12 += b1 * b2 * iw
-            m22 += b2 * b2 * iw
-        Mi = inv3([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
-        K = {j: [x / w[j] for x in _vecmat(cols[j], Mi)] for j in free}
-        QR = None
-        EK = [[-x for x in row] for row in Mi]
-        EKa = [[abs(x) for x in row] for row in Mi]
-    else:
-        # Independent columns short of R^3: the W_v least-squares solution (W drops out),
-        # uf = (B_F^T Q B_F)^-1 B_F^T Q t'; nu = -B_F (B_F^T B_F)^-1 W_F uf (least norm).
-        QB = [cols[j] if Q is IDENTITY else _matvec(Q, cols[j]) for j in free]
-        K = {}
-        R = [[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
-        EK = [[0.0] * 3 for _ in range(3)]
-        EKa = [[0.0] * 3 for _ in range(3)]
-        if free:
-            Gi = _inv_small([[_dot(cols[j], qb) for qb in QB] for j in free])
-            Hi = _inv_small([[_dot(cols[j], cols[k]) for k in free] for j in free])
-            for a, j in enumerate(free):
-                row = [sum(Gi[a][b] * QB[b][c] for b in range(len(free))) for c in range(3)]
-                K[j] = row
-                b = cols[j]
-                e = [-w[j] * sum(Hi[c][a] * cols[k][r] for c, k in enumerate(free))
-                     for r in range(3)]
-                for r in range(3):
-                    Rr, Er, Ear, br, er, aer = R[r], EK[r], EKa[r], b[r], e[r], abs(e[r])
-                    for c in range(3):
-                        Rr[c] += br * row[c]
-                        Er[c] += er * row[c]
-                        Ear[c] += aer * abs(row[c])
-        QR = R if Q is IDENTITY else _matmul(Q, R)
+    # Rank 3: uf = W_F^-1 B_F^T M^-1 t', M = B_F W_F^-1 B_F^T (eq. 13); zero residual;
+    # nu = -M^-1 t' (the stage-2 multiplier of B u = tau).
+    m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+    for j in free:
+        b0, b1, b2 = cols[j]
+        iw = 1.0 / w[j]
+        m00 += b0 * b0 * iw
+        m01 += b0 * b1 * iw
+        m02 += b0 * b2 * iw
+        m11 += b1 * b1 * iw
+        m12 += b1 * b2 * iw
+        m22 += b2 * b2 * iw
+    Mi = inv3([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
+    K = {j: [x / w[j] for x in _vecmat(cols[j], Mi)] for j in free}
+    EK = [[-x for x in row] for row in Mi]
+    EKa = [[abs(x) for x in row] for row in Mi]
     # |B_F| |K| + I: the magnitude of the residual map's terms.
     BKa = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     Ka = {}
@@ -166,8 +151,8 @@ def free_set_maps(free, cols, w, Q, absQ):
             continue
         b = cols[i]
         ab = [abs(x) for x in b]
-        Ga[i] = ga = _vecmat(ab, QBKa)
-        G[i] = [0.0, 0.0, 0.0] if QR is None else _clean(_vecmat(b, QR), ga)
+        Ga[i] = _vecmat(ab, QBKa)
+        G[i] = [0.0, 0.0, 0.0]
         Ma[i] = ma = _vecmat(ab, EKa)
         M[i] = _clean(_vecmat(b, EK), ma)
     for j in free:
@@ -317,3 +302,219 @@ def cond_bound(layout, mask, w_of):
         return 1.0
     ws = [w_of[i] for i in members]
     return layout.cond[mask] * math.sqrt(max(ws) / min(ws))
+
+
+# -- every pattern at once -------------------------------------------------------------------
+# ``batch_sets`` computes ``free_set_maps`` / ``ls_state_maps`` for every free set of a fault
+# state with NumPy element-wise operations (no reductions, no matmul), written in the same order
+# as the scalar code above: IEEE arithmetic rounds each operation alike wherever it runs, so
+# the maps are the same bits as the scalar code gives one set at a time (tested), on every CPU.
+
+def _ls_arrays(layout, plain, Q, absQ):
+    """``ls_set_maps`` of every independent set of at most two columns, as arrays (cached).
+
+    Returns (row of each mask or -1, slots (Sg, 2) of the free columns or -1, K, Ka, G, Ga
+    (Sg, n, 3), Cm, Dm (Sg, n, 2)); computed once per allocator and W_v side.
+    """
+    cache = layout.ls_arrays
+    out = cache.get(plain)
+    if out is not None:
+        return out
+    n = layout.n
+    masks = [m for m in range(1 << n)
+             if bin(m).count('1') <= 2 and layout.rank[m] == bin(m).count('1')]
+    row = np.full(1 << n, -1, dtype=np.intp)
+    Sg = len(masks)
+    slots = np.full((Sg, 2), -1, dtype=np.intp)
+    K, Ka, G, Ga = (np.zeros((Sg, n, 3)) for _ in range(4))
+    Cm, Dm = np.zeros((Sg, n, 2)), np.zeros((Sg, n, 2))
+    for g, m in enumerate(masks):
+        row[m] = g
+        ls = layout.ls_cache.get((m, plain))
+        if ls is None:
+            ls = layout.ls_cache[(m, plain)] = ls_set_maps(layout.members[m], layout.cols, Q,
+                                                           absQ)
+        free, Kd, Kad, Gd, Gad, Cd, Dd = ls
+        slots[g, :len(free)] = free
+        for j in free:
+            K[g, j], Ka[g, j] = Kd[j], Kad[j]
+        for i in Gd:
+            G[g, i], Ga[g, i] = Gd[i], Gad[i]
+            Cm[g, i, :len(free)] = Cd[i]
+            Dm[g, i, :len(free)] = Dd[i]
+    out = cache[plain] = (row, slots, K, Ka, G, Ga, Cm, Dm)
+    return out
+
+
+def _vclean(x, mag):
+    """``_clean`` over the last axis (rows of 3)."""
+    cut = _ROUNDOFF * np.maximum(np.maximum(mag[..., 0], mag[..., 1]), mag[..., 2])
+    return np.where(np.abs(x) <= cut[..., None], 0.0, x)
+
+
+# inv3's adjugate, entry by entry, as index pairs into M's nine entries a..i (row-major).
+_A, _B, _C, _D, _E, _F, _G, _H, _I = range(9)
+_ADJ = (np.array([_E, _C, _B, _F, _A, _C, _D, _B, _A]),
+        np.array([_I, _H, _F, _G, _I, _D, _H, _G, _E]),
+        np.array([_F, _B, _C, _D, _C, _A, _E, _A, _B]),
+        np.array([_H, _I, _E, _I, _G, _F, _G, _H, _D]))
+_SYM = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])          # the normal matrix's 6 entries as a..i
+_PAIRS = (np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2]))
+_COF = np.array([0, 3, 6])                             # the cofactors det expands along row 1
+_EYE3 = np.eye(3)
+
+
+def _rank3_maps(cols, w, F, absQs):
+    """``free_set_maps``' rank-3 branch for every free set at once (rows of singular sets junk).
+
+    Returns K, Ka (free thrusters), M, Ma (saturated) and Ga for each magnitude matrix of
+    ``absQs``; G is zero (no residual).
+    """
+    S, na = F.shape
+    Bc = np.array(cols)                                               # (na, 3)
+    wv = np.array(w)
+    iw = 1.0 / wv
+    # m00, m01, m02, m11, m12, m22: sum over the free j of b_jr b_jc / w_j, in j's order.
+    terms = np.where(F[:, :, None], (Bc[:, _PAIRS[0]] * Bc[:, _PAIRS[1]] * iw[:, None])[None],
+                     0.0)
+    m = terms[:, 0] + 0.0                   # as the scalar sum: 0.0 + x (no -0.0 survives)
+    for j in range(1, na):
+        m = m + terms[:, j]
+    M9 = m[:, _SYM]
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        p1, q1, p2, q2 = _ADJ
+        adj = M9[:, p1] * M9[:, q1] - M9[:, p2] * M9[:, q2]
+        d = M9[:, :3] * adj[:, _COF]
+        Mi = (adj * (1.0 / (d[:, 0] + d[:, 1] + d[:, 2]))[:, None]).reshape(S, 3, 3)
+        # K_j = (b_j^T Mi) / w_j, the terms summed in _vecmat's order.
+        K = _vvecmat(Bc, Mi) / wv[None, :, None]
+        Ka = np.abs(K)
+        aB = np.abs(Bc)
+        parts = np.where(F[:, :, None, None], aB[None, :, :, None] * Ka[:, :, None, :], 0.0)
+        BKa = _EYE3 + parts[:, 0]
+        for j in range(1, na):
+            BKa = BKa + parts[:, j]
+        # Ga (one per weighting side), Ma and M: _vecmat rows of |b_i| or b_i, stacked.
+        mats = [BKa if absQ is IDENTITY else _vmatmul(np.array(absQ)[None], BKa)
+                for absQ in absQs] + [np.abs(Mi), -Mi]
+        rows = _vvecmat(np.stack([aB] * (len(absQs) + 1) + [Bc])[:, None], np.stack(mats))
+        clean = _vclean(np.stack([rows[-1], K]), np.stack([rows[-2], Ka]))
+    return clean[1], Ka, clean[0], rows[-2], list(rows[:-2])
+
+
+def _vvecmat(x, M):
+    """_vecmat of rows x (..., na, 3) with matrices M (..., S, 3, 3): (..., S, na, 3)."""
+    return (x[..., 0, None] * M[..., None, 0, :] + x[..., 1, None] * M[..., None, 1, :]
+            + x[..., 2, None] * M[..., None, 2, :])
+
+
+def _vmatmul(A, B):
+    """_matmul of (S, 3, 3) stacks, element-wise in its order."""
+    return (A[:, :, 0, None] * B[:, None, 0, :] + A[:, :, 1, None] * B[:, None, 1, :]
+            + A[:, :, 2, None] * B[:, None, 2, :])
+
+
+def _set_table(layout, alive, masks):
+    """Return what the free sets of an alive set need apart from the weights and W_v (cached).
+
+    Returns (F, short, rank_ok, cond, gmask): the free sets (S, na), which are short of R^3,
+    which have independent columns, their condition numbers (healthy B) and global masks.
+    """
+    key = tuple(alive)
+    out = layout.set_tables.get(key)
+    if out is None:
+        F = masks.astype(bool)
+        nfree = F.sum(axis=1)
+        gmask = (F * np.array([1 << i for i in alive])).sum(axis=1)
+        short = nfree < 3
+        rank_ok = np.array(layout.rank)[gmask] == np.minimum(nfree, 3)
+        out = layout.set_tables[key] = (F, short, rank_ok, np.array(layout.cond)[gmask], gmask)
+    return out
+
+
+def _ls_table(layout, alive, plain, Q, absQ, masks):
+    """``ls_set_maps`` of an alive set's independent short free sets, gathered (cached).
+
+    Returns (ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has): which sets, per thruster its row
+    (K free, G saturated) and magnitude, the multiplier coefficients Cm, Dm per free slot, each
+    slot's K row and magnitude, its local thruster number and whether it exists.
+    """
+    key = (tuple(alive), plain)
+    out = layout.ls_tables.get(key)
+    if out is not None:
+        return out
+    F, short, rank_ok, _, gmask = _set_table(layout, alive, masks)
+    na = len(alive)
+    ls = short & rank_ok
+    lrow, slots, Kg, Kag, Gg, Gag, Cg, Dg = _ls_arrays(layout, plain, Q, absQ)
+    al = np.array(alive)
+    g = np.where(ls, lrow[gmask], 0)
+    lsm = ls[:, None, None]
+    Fe = F[..., None]
+    KGl = np.where(lsm, np.where(Fe, Kg[g][:, al], Gg[g][:, al]), 0.0)
+    KGal = np.where(lsm, np.where(Fe, Kag[g][:, al], Gag[g][:, al]), 0.0)
+    Cl = np.where(lsm, Cg[g][:, al], 0.0)
+    Dl = np.where(lsm, Dg[g][:, al], 0.0)
+    gslot = slots[g]                                                  # (S, 2) global or -1
+    has = ls[:, None] & (gslot >= 0)
+    local = np.full(layout.n, -1, dtype=np.intp)
+    local[al] = np.arange(na)
+    slot = np.where(has, local[np.where(gslot >= 0, gslot, 0)], 0)
+    gs = np.where(has, gslot, 0)
+    Kslot = Kg[g[:, None], gs]                                        # (S, 2, 3)
+    Kaslot = Kag[g[:, None], gs]
+    out = layout.ls_tables[key] = (ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has)
+    return out
+
+
+def batch_sets(layout, alive, w, sides, w_ratio, masks, rel_factor):
+    """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
+
+    ``alive`` the alive thrusters (columns of ``layout``), ``w`` their weights, ``sides`` a
+    sequence of (plain, Q, absQ, kappa_extra): the stage-1 weighting and its magnitude
+    (``IDENTITY`` inside Phi), whether it is the identity, and the factor the conditioning of
+    a set short of R^3 takes from W_v (1 inside Phi); ``w_ratio`` sqrt(w_max / w_min),
+    ``masks`` the free sets (solver._layout), ``rel_factor`` REL.
+
+    Returns {plain: (KG, KGa, M, Ma (S, na, 3), ok (S,), rel (S,))}: per set and thruster the
+    closed-form row (free) or stage-1 gradient row (saturated) and its magnitude row, the
+    stage-2 multiplier row and its magnitude (+0.0 on free thrusters), whether ``pattern_rows``
+    serves the set (False: rank-deficient or too ill-conditioned, the SVD batch's; its rows
+    are then meaningless) and its round-off factor. That is ``free_set_maps`` /
+    ``ls_state_maps`` and ``_rel`` of every set, the same bits (tested), element-wise.
+    """
+    cols = [layout.cols[i] for i in alive]
+    F, short, rank_ok, cond, _ = _set_table(layout, alive, masks)
+    wv = np.array(w)
+    # cond_bound of every set: its weights enter through sqrt(w_max / w_min); 1 when empty.
+    wmax = np.where(F, wv, 0.0).max(axis=1)                          # weights are >= 1
+    wmin = np.where(F, wv, np.inf).min(axis=1)
+    kappa0 = np.where(wmax > 0.0, cond * np.sqrt(wmax / wmin), 1.0)
+    cw = cond * w_ratio
+    # Per free set: K, Ka on the free thrusters; G, Ga, M, Ma on the saturated ones. Sets of
+    # at least three: free_set_maps (the same for both sides but Ga); short ones:
+    # ls_state_maps (the multipliers' weights).
+    K, Ka, Ms, Mas, Gas = _rank3_maps(cols, w, F, [side[2] for side in sides])
+    Fe = F[..., None]
+    out = {}
+    for (plain, Q, absQ, kappa_extra), Ga in zip(sides, Gas):
+        kappa = np.where(short, kappa0 * kappa_extra, kappa0)
+        ok = rank_ok & (kappa <= PY_COND_MAX)
+        kr = np.maximum(1.0, np.where(short, cw * kappa_extra, cw))
+        ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has = _ls_table(layout, alive, plain, Q,
+                                                                    absQ, masks)
+        # m = 0.0 + f_0 K_0 (+ f_1 K_1): a missing slot has w = 0 and adds +-0.0, which changes
+        # no sum that starts at 0.0 (ls_state_maps adds existing slots only).
+        wj = wv[slot] * has                                            # (S, 2)
+        p = (-wj[:, None, :] * Cl)[..., None] * Kslot[:, None, :, :]    # (S, na, 2, 3)
+        pa = (wj[:, None, :] * Dl)[..., None] * Kaslot[:, None, :, :]
+        m = _vclean(p[:, :, 0] + 0.0 + p[:, :, 1], pa[:, :, 0] + 0.0 + pa[:, :, 1])
+        ma = pa[:, :, 0] + 0.0 + pa[:, :, 1]
+        lsm = ls[:, None, None]
+        # +0.0 on the free thrusters so that pattern_rows' products give its literal zeros.
+        out[plain] = (np.where(lsm, KGl, np.where(Fe, K, 0.0)),
+                      np.where(lsm, KGal, np.where(Fe, Ka, Ga)),
+                      np.where(Fe, 0.0, np.where(lsm, m, Ms)),
+                      np.where(Fe, 0.0, np.where(lsm, ma, Mas)),
+                      ok, rel_factor * (kr * kr))
+    return out

@@ -33,11 +33,16 @@ own round-off, ``REL * (|a| . |tau| + |b|)`` propagated through the same product
 it (a running error bound), never with an absolute number. The conditioning limits below make
 those bounds small enough that a pattern certified within them is the optimum's to ~1e-9.
 
-A fault state costs the pseudoinverse and the gauge in plain Python floats; a pattern's rows
-are built the first time it is met (closed_form.py), or taken from an SVD batch over all 2^n
-free sets and 3^n patterns (built once per fault state and side of Phi when first needed) for
-rank-deficient or ill-conditioned free sets and the exhaustive step. Nothing is compiled per
-fault state or pattern (see codegen.py).
+A fault state costs every free set's maps (closed_form.batch_sets: NumPy element-wise, the
+same bits as the scalar closed form), the pseudoinverse and the gauge; a pattern's rows are
+built from its free set's maps the first time it is met (closed_form.pattern_rows, a few
+microseconds), or taken from an SVD batch over all 2^n free sets and 3^n patterns (built once
+per fault state and side of Phi when first needed) for rank-deficient or ill-conditioned free
+sets and the exhaustive step. Nothing is compiled per fault state or pattern (see codegen.py).
+
+Per call, a warm start goes first (``warm_step``): the previous pattern certified alone, its
+side of Phi proven without the gauge. Otherwise the gauge decides the side; inside Phi the
+pseudoinverse (steps 1-2) comes next.
 """
 
 import itertools
@@ -46,8 +51,8 @@ import math
 import numpy as np
 
 from . import codegen
-from .closed_form import (cond_bound, free_set_maps, IDENTITY, Layout, ls_set_maps,
-                          ls_state_maps, pattern_rows, PY_COND_MAX)
+from .closed_form import (batch_sets, cond_bound, free_set_maps, IDENTITY, Layout,
+                          ls_set_maps, ls_state_maps, pattern_rows, PY_COND_MAX)
 from .codegen import ROW
 from .geometry import DEAD_BOUND
 
@@ -108,6 +113,30 @@ def _layout(na):
     return lay
 
 
+def _facets(layout, alive):
+    """Facet normals of Phi over the alive thrusters and their patterns (cached per allocator).
+
+    Returns ([(normal, projections of the alive columns on it, pair)], {+-(index + 1): the
+    facet's pattern}): the generators of a facet free, the others toward its outward normal.
+    The bounds do not enter, so a fault state only computes the facets' offsets.
+    """
+    out = layout.facets.get(alive)
+    if out is None:
+        pos = set(alive)
+        rows, keys = [], {}
+        for (i, j), nrm, proj in zip(layout.pairs, layout.normals, layout.proj):
+            if i not in pos or j not in pos:
+                continue
+            pa = tuple(proj[k] for k in alive)
+            rows.append((nrm, pa, (i, j)))
+            cut = 1e-12 * max(abs(p) for p in pa)
+            key = tuple((1 if p > 0.0 else -1) if abs(p) > cut else 0 for p in pa)
+            keys[len(rows)] = key
+            keys[-len(rows)] = tuple(-k for k in key)
+        out = layout.facets[alive] = (rows, keys)
+    return out
+
+
 def _pinv(U, sv, Vt, rank):
     """Batched pseudoinverse from an SVD, singular values past ``rank`` treated as zero."""
     k = sv.shape[1]
@@ -158,6 +187,7 @@ class FaultState:
         self.free_key = (0,) * na
         self.compiled = bool(compiled)
         self._patterns_in = {}
+        self._spans = {}
         # With W_v = I the rows outside Phi are those inside (same maps, same rel): one cache.
         self._patterns_out = self._patterns_in if self._identity_W else {}
         self._batch = {}
@@ -183,8 +213,19 @@ class FaultState:
         if layout.max_cond * self._w_ratio > COND_MAX:
             self._batch_svd()
         self._w_of = dict(zip(al, self._w))
+        # Every free set's maps at once (closed_form.batch_sets, NumPy, with the state): a
+        # pattern met for the first time costs only its own rows (pattern_rows). Outside Phi a
+        # W_v other than I has maps of its own.
+        self._free_id = _layout(na)[3].tolist()
+        masks = _layout(na)[4]
+        self._set_lists = {}
+        self._sets = batch_sets(
+            layout, al, self._w,
+            [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
+             for plain in ((True,) if self._identity_W else (True, False))],
+            self._w_ratio, masks, REL)
         # Steps 1-2 (eq. 13): the all-free pattern's closed form is the weighted pseudoinverse.
-        if self.rank == 3 and self._python_ok(self.free_key, True):
+        if self.rank == 3 and self._sets[True][4][-1]:
             c = self.coefficients(self.free_key, True)
             P = [c[j * ROW:j * ROW + 3] for j in range(na)]
             rel = self._rel(alive_mask, na, True)
@@ -230,7 +271,8 @@ class FaultState:
         kappa = self.layout.cond[mask] * self._w_ratio
         if nfree < 3 and not inside:
             kappa *= self._wv_cond
-        return REL * max(1.0, kappa) ** 2
+        kappa = max(1.0, kappa)
+        return REL * (kappa * kappa)
 
     def _python_ok(self, key, inside):
         """Return the free set's mask when closed_form may solve ``key``, else None."""
@@ -369,40 +411,29 @@ class FaultState:
 
     def _build_gauge(self, na):
         """Gauge rows of Phi about its centre c = B (lo + hi) / 2 (geometry.zonotope_facets)."""
-        lay = self.layout
-        pos = {i: j for j, i in enumerate(self.alive)}
-        lo, hi = self.lo, self.hi
-        rows, keys = [], []
-        mid = [(a + b) * 0.5 for a, b in zip(lo, hi)]
-        half = [(b - a) * 0.5 for a, b in zip(lo, hi)]
-        alive = self.alive
-        for (i, j), nrm, proj in zip(lay.pairs, lay.normals, lay.proj):
-            if i not in pos or j not in pos:
-                continue
-            h = shift = top = 0.0
-            pa = []
-            for k, m, r in zip(alive, mid, half):
-                p = proj[k]
-                pa.append(p)
-                ap = abs(p)
-                h += ap * r
+        facets = _facets(self.layout, self.alive)
+        rows = []
+        mid = [(a + b) * 0.5 for a, b in zip(self.lo, self.hi)]
+        half = [(b - a) * 0.5 for a, b in zip(self.lo, self.hi)]
+        for nrm, pa, _ in facets[0]:
+            h = shift = 0.0
+            for p, m, r in zip(pa, mid, half):
+                h += abs(p) * r
                 shift += p * m
-                if ap > top:
-                    top = ap
             rows += [nrm[0], nrm[1], nrm[2], 1.0 / (h + shift), 1.0 / (h - shift)]
-            # The facet's pattern: its generators free, the others toward its outward normal.
-            cut = 1e-12 * top
-            keys.append(tuple((1 if p > 0.0 else -1) if abs(p) > cut else 0 for p in pa))
+        # Facet +-(f + 1)'s value n . tau / offset as (n, signed 1 / offset), for warm_step.
+        self._facet_rows = fr = {}
+        for f in range(len(rows) // 5):
+            n0, n1, n2, kp, km = rows[5 * f:5 * f + 5]
+            fr[f + 1] = (n0, n1, n2, kp)
+            fr[-(f + 1)] = (n0, n1, n2, -km)
         nf = na * (na - 1) // 2
         rows += [0.0] * (5 * nf - len(rows))
         self._gauge_c = gc = tuple(rows)
         self._gauge_fn = fn = codegen.compiled('gauge', nf) if self.compiled else \
             codegen.gauge_plain
         self.gauge = lambda t0, t1, t2: fn(t0, t1, t2, gc)
-        self.facet_keys = {}
-        for f, key in enumerate(keys):
-            self.facet_keys[f + 1] = key
-            self.facet_keys[-(f + 1)] = tuple(-k for k in key)
+        self.facet_keys = facets[1]
 
     # -- per call ----------------------------------------------------------------------------
     def pseudoinverse(self, t0, t1, t2, tn):
@@ -412,38 +443,60 @@ class FaultState:
     def coefficients(self, key, inside=True):
         """Return the flat coefficient tuple of pattern ``key`` (see codegen), cached.
 
-        ``inside``: tau is in Phi (the stage-1 rows with W_v = I) or not (with W_v).
+        ``inside``: tau is in Phi (the stage-1 rows with W_v = I) or not (with W_v). The rows
+        are ``closed_form.pattern_rows`` of the free set's maps from the state's batch
+        (``closed_form.batch_sets``), or for a free set it does not solve the SVD batch's.
         """
         cache = self._patterns_in if inside else self._patterns_out
         c = cache.get(key)
         if c is None:
-            ok = self._python_ok(key, inside)
-            if ok is not None:
-                mask, nfree = ok
-                plain = inside or self._identity_W
-                maps = self._maps.get((mask, plain))
+            side = inside or self._identity_W
+            k = self._index[key]
+            f = self._free_id[k]
+            KG, KGa, M, Ma, ok, rel = self._sets[side]
+            if ok[f]:
+                maps = self._set_lists.get((side, f))
                 if maps is None:
-                    if nfree < 3:
-                        # Weight-free part shared by every fault state of the allocator.
-                        shared = self.layout.ls_cache
-                        ls = shared.get((mask, plain))
-                        if ls is None:
-                            ls = shared[(mask, plain)] = ls_set_maps(
-                                self.layout.members[mask], self.layout.cols,
-                                self._Q[plain], self._absQ[plain])
-                        maps = ls_state_maps(ls, self._w_of, self.alive)
-                    else:
-                        free = [j for j, k in enumerate(key) if k == 0]
-                        maps = free_set_maps(free, self._cols, self._w, self._Q[plain],
-                                             self._absQ[plain])
-                    self._maps[(mask, plain)] = maps
+                    kg, kga = KG[f].tolist(), KGa[f].tolist()
+                    maps = self._set_lists[(side, f)] = (kg, kga, kg, kga, M[f].tolist(),
+                                                         Ma[f].tolist())
                 c = tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, maps,
-                                       self._rel(mask, nfree, inside)))
+                                       float(rel[f])))
             else:
-                C = self.batch_side(inside)[0]
-                c = tuple(C[self._index[key]].ravel().tolist())
+                c = tuple(self.batch_side(inside)[0][k].ravel().tolist())
             cache[key] = c
         return c
+
+    def python_rows(self, key, inside=True):
+        """Return pattern ``key``'s rows by ``closed_form.pattern_rows``, one at a time.
+
+        With the maps from ``free_set_maps`` / ``ls_state_maps``, one set at a time: the
+        definition of what ``batch_sets`` computes for every set at once (the same bits:
+        tested); None for a free set closed_form does not solve.
+        """
+        ok = self._python_ok(key, inside)
+        if ok is not None:
+            mask, nfree = ok
+            plain = inside or self._identity_W
+            maps = self._maps.get((mask, plain))
+            if maps is None:
+                if nfree < 3:
+                    # Weight-free part shared by every fault state of the allocator.
+                    shared = self.layout.ls_cache
+                    ls = shared.get((mask, plain))
+                    if ls is None:
+                        ls = shared[(mask, plain)] = ls_set_maps(
+                            self.layout.members[mask], self.layout.cols,
+                            self._Q[plain], self._absQ[plain])
+                    maps = ls_state_maps(ls, self._w_of, self.alive)
+                else:
+                    free = [j for j, k in enumerate(key) if k == 0]
+                    maps = free_set_maps(free, self._cols, self._w, self._Q[plain],
+                                         self._absQ[plain])
+                self._maps[(mask, plain)] = maps
+            return tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, maps,
+                                      self._rel(mask, nfree, inside)))
+        return None
 
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
@@ -468,17 +521,25 @@ class FaultState:
         residual), False when outside and None when B lost rank (the caller decides).
         """
         if not self.lo:
-            return [], 0, (), None
-        u, feasible, ukey = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
-        if feasible:
-            return u, 0, self.free_key, None if self.rank < 3 else True
-        inside = None
-        f = None
-        near = False
+            return [], 0, (), None, True, None
         if self._gauge_fn is not None:
+            # The gauge first: outside Phi the pseudoinverse cannot be feasible, and is only
+            # computed should the seeds below not certify (_chains).
             g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
             inside = g <= 1.0 + TOL_GAUGE
             near = g <= 1.0 + TOL_NEAR
+            if inside:
+                u, feasible, ukey = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
+                if feasible:
+                    return u, 0, self.free_key, True, True, None
+            else:
+                u = ukey = None
+        else:
+            u, feasible, ukey = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
+            if feasible:
+                return u, 0, self.free_key, None, True, None
+            inside = f = None
+            near = False
         # Seeds: the previous solution's pattern (warm start); outside Phi, the pattern of the
         # facet tau projects on; inside, that of the clipped pseudoinverse solution (ukey).
         # Inside Phi, or so near it that the W_v and the unweighted optimum differ by less than
@@ -494,15 +555,47 @@ class FaultState:
             c = patterns.get(first)
             out = step(t0, t1, t2, tn, first, c or self.coefficients(first, inner))
             if out.__class__ is list:
-                return out, 0, first, inside
+                return out, 0, first, inside, inner, f
         else:
             first = out = None
         return self._chains(t0, t1, t2, tn, warm, f, inside, inner, ukey, u, first, out,
-                            max_iterations, tol)
+                            max_iterations, tol) + (inner, f)
+
+    def warm_step(self, t0, t1, t2, tn, warm):
+        """Certify the previous call's pattern on its own: (u_alive, inside) or None.
+
+        The common call of a smooth command (warm start, tau in the same region, rank 3, the
+        least-squares mode): no pseudoinverse and no gauge. ``warm`` is the previous call's
+        (u, key, outer, facet). Its rows side needs no gauge either: outside Phi (``outer``:
+        certified with the W_v rows) one facet value beyond 1 + TOL_NEAR proves tau still
+        clearly outside, since the gauge is the largest facet value; inside, a certified
+        pattern whose free set spans R^3 has zero residual with the thrusters within their
+        bounds, which puts tau in Phi (to round-off). None: the full ``solve`` decides.
+        """
+        key = warm[1]
+        if warm[2]:
+            n0, n1, n2, k = self._facet_rows[warm[3]]
+            if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
+                return None
+            out = self._step_fn(t0, t1, t2, tn, key, self._patterns_out.get(key) or
+                                self.coefficients(key, False))
+            return (out, False) if out.__class__ is list else None
+        out = self._step_fn(t0, t1, t2, tn, key, self._patterns_in.get(key) or
+                            self.coefficients(key, True))
+        if out.__class__ is list:
+            spans = self._spans.get(key)
+            if spans is None:
+                mask = sum(1 << i for i, k in zip(self.alive, key) if k == 0)
+                spans = self._spans[key] = self.layout.rank[mask] == 3
+            if spans:
+                return out, True
+        return None
 
     def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, first, out,
                 max_iterations, tol):
         """Continue ``solve`` after the first seed's first step (``first`` proposed ``out``)."""
+        if u is None:
+            u, _, ukey = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
         lo, hi = self.lo, self.hi
         seed = self.facet_keys[f] if inside is False else ukey
         patterns = self._patterns_in if inner else self._patterns_out
