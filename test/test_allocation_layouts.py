@@ -488,8 +488,8 @@ def test_batch_maps_give_the_scalar_rows_bit_for_bit(n):
 
     Rows in physical units, random fault weights, a dead thruster, W_v full (both sides of
     Phi): each pattern's rows from the state's batch equal python_rows bit for bit (the batch
-    is an optimisation of the scalar code, not an approximation), and the batch serves the
-    same patterns as the scalar code does.
+    is an optimisation of the scalar code, not an approximation), and the same patterns are
+    served by the closed form.
     """
     rng = np.random.default_rng(211 + n)
     served = 0
@@ -504,9 +504,9 @@ def test_batch_maps_give_the_scalar_rows_bit_for_bit(n):
         for inside in (True, False):
             for key in state._keys:
                 want = state.python_rows(key, inside)
-                ok = state._sets[inside or state._identity_W][4][
-                    state._free_id[state._index[key]]]
-                assert bool(ok) == (want is not None), (key, inside)
+                served_here = state._maps_of(inside or state._identity_W,
+                                             state._free_id[state._index[key]]) is not None
+                assert served_here == (want is not None), (key, inside)
                 if want is None:
                     continue
                 served += 1
@@ -522,7 +522,7 @@ def test_batch_maps_leave_dependent_free_sets_to_the_svd_batch():
     B[:, 3] = -0.5 * B[:, 1]
     alloc = HybridAllocator(B=B, u_min=u_min)
     state = alloc._state
-    ok = state._sets[True][4]
+    ok = [state._maps_of(True, f) is not None for f in range(1 << 5)]
     both = [m for m in range(1 << 5) if m >> 1 & 1 and m >> 3 & 1]
     assert not any(ok[m] for m in both if bin(m).count('1') <= 3)
     assert all(ok[m] for m in both if bin(m).count('1') > 3)
@@ -564,3 +564,44 @@ def test_warm_step_gives_what_the_full_path_gives(n):
             assert abs(fast._state.gauge(*(np.array(fast._row_scale) * tau).tolist())[0]
                        - 1.0) < 1e-9
     assert shortcut > len(taus) // 2
+
+
+def test_with_options_builds_no_fault_state_and_leaves_the_original():
+    """A solver or output change on a copy: same answers as a fresh allocator, nothing rebuilt."""
+    rng = np.random.default_rng(229)
+    B, u_min = layout(5, rng)
+    s = [1.0, 0.5, 1.0, 0.7, 1.0]
+    alloc = HybridAllocator(B=B, u_min=u_min, fault_bounds=s)
+    builds = alloc.fault_state_builds
+    new = alloc.with_options(1e-6, 5, 'scaling', False, directions=[1, -1, 1, 1, -1],
+                             thrust_exponent=2.0, full_scale=1000)
+    fresh = HybridAllocator(B=B, u_min=u_min, fault_bounds=s, tol=1e-6, max_iterations=5,
+                            mode='scaling', warm_start=False, directions=[1, -1, 1, 1, -1],
+                            thrust_exponent=2.0, full_scale=1000)
+    assert new.fault_state_builds == builds
+    for tau in rng.uniform(-1.5, 1.5, (100, 3)) * np.abs(B).sum(axis=1):
+        a, b = new.allocate(tau), fresh.allocate(tau)
+        assert a.setpoints.tolist() == b.setpoints.tolist() and a.region == b.region
+        np.testing.assert_allclose(a.u, b.u, atol=1e-12)
+    assert alloc.mode == 'least_squares' and alloc.output.full_scale == 100
+    with pytest.raises(ValueError, match='mode'):
+        alloc.with_options(1e-9, 20, 'fast', True)
+    with pytest.raises(ValueError, match='max_iterations'):
+        alloc.with_options(1e-9, 2.5, 'scaling', True)
+    with pytest.raises(ValueError, match='reverse_ratio'):
+        alloc.with_options(1e-9, 20, 'scaling', True, reverse_ratio=[0.5] * 5)
+
+
+def test_with_fault_bounds_tries_a_state_without_touching_the_original():
+    rng = np.random.default_rng(233)
+    B, u_min = layout(4, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min)
+    tau = (0.3 * np.abs(B).sum(axis=1)).tolist()
+    before = alloc.allocate(tau).u.tolist()
+    trial = alloc.with_fault_bounds([1.0, 0.0, 1.0, 1.0])
+    assert trial.fault_bounds.tolist() == [1.0, 0.0, 1.0, 1.0] and trial.allocate(tau).u[1] == 0
+    assert alloc.fault_bounds.tolist() == [1.0] * 4 and alloc.allocate(tau).u.tolist() == before
+    assert len(alloc._states) == 1 and len(trial._states) == 2
+    with pytest.raises(ValueError, match=r'\[0, 1\]'):
+        alloc.with_fault_bounds([1.0, 1.5, 1.0, 1.0])
+    assert alloc.fault_bounds.tolist() == [1.0] * 4

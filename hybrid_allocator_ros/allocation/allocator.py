@@ -1,6 +1,7 @@
 """HybridAllocator: the public face of the allocation core (no rclpy here)."""
 
 from collections import OrderedDict
+import copy
 import math
 from math import isfinite
 import time
@@ -150,11 +151,7 @@ class HybridAllocator:
         self.n = self.B.shape[1]
         self.epsilon = _check_open_unit(epsilon, 'epsilon')
         self.tol = _check_positive(tol, 'tol')
-        if not isinstance(max_iterations, (int, float, np.integer, np.floating)) or \
-                isinstance(max_iterations, bool) or not math.isfinite(max_iterations) or \
-                int(max_iterations) != max_iterations or max_iterations < 0:
-            raise ValueError(f'max_iterations must be an integer >= 0, got {max_iterations!r}')
-        self.max_iterations = int(max_iterations)
+        self.max_iterations = _check_iterations(max_iterations)
         self.compiled = bool(compiled)
         self.u_min, self.u_max = check_box(u_min, u_max, self.n)
         # Each row of B to a largest entry of 1: tau' = D tau, B' = D B, and
@@ -184,21 +181,11 @@ class HybridAllocator:
                 if na >= 3:
                     codegen.compiled('gauge', na * (na - 1) // 2)
         self._weighting = weighting(self._Wn, self._wv_cond)
-        if mode not in MODES:
-            raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
-        self.mode = mode
+        self.mode = _check_mode(mode)
         self._approximate = mode != 'least_squares'
         self.warm_start = bool(warm_start)
-        if (u_min is not None or u_max is not None) and reverse_ratio is not None:
-            raise ValueError('give reverse_ratio or u_min/u_max, not both: the asymmetric '
-                             'bounds already say how strong reverse thrust is')
-        if u_min is None and u_max is None:
-            self.output = OutputStage(self.n, directions, reverse_ratio, thrust_exponent,
-                                      full_scale)
-        else:
-            self.output = OutputStage(self.n, directions, None, thrust_exponent, full_scale,
-                                      u_min=self.u_min, u_max=self.u_max)
-        self._setpoints = self.output._setpoints
+        self._asymmetric = u_min is not None or u_max is not None
+        self._set_output(directions, reverse_ratio, thrust_exponent, full_scale)
         self._states = OrderedDict()
         self._warm = None
         self._state = None
@@ -211,6 +198,52 @@ class HybridAllocator:
                                     max(np.abs(self.u_min).max(), self.u_max.max())) / \
             max(self._row_scale)
         self.set_fault_bounds(np.ones(self.n) if fault_bounds is None else fault_bounds)
+
+    def _set_output(self, directions, reverse_ratio, thrust_exponent, full_scale):
+        if self._asymmetric and reverse_ratio is not None:
+            raise ValueError('give reverse_ratio or u_min/u_max, not both: the asymmetric '
+                             'bounds already say how strong reverse thrust is')
+        if self._asymmetric:
+            self.output = OutputStage(self.n, directions, None, thrust_exponent, full_scale,
+                                      u_min=self.u_min, u_max=self.u_max)
+        else:
+            self.output = OutputStage(self.n, directions, reverse_ratio, thrust_exponent,
+                                      full_scale)
+        self._setpoints = self.output._setpoints
+
+    def with_options(self, tol, max_iterations, mode, warm_start, directions=None,
+                     reverse_ratio=None, thrust_exponent=1.0, full_scale=100):
+        """Return a copy with new solver and output options that shares the fault states.
+
+        The options that leave the fault states alone (their meaning as in the constructor,
+        checked alike): a change of them builds no fault state again. The copy has its own
+        cache of (shared, read-only) fault states: this allocator is left as it was.
+        """
+        new = self._copy()
+        new.tol = _check_positive(tol, 'tol')
+        new.max_iterations = _check_iterations(max_iterations)
+        new.mode = _check_mode(mode)
+        new._approximate = mode != 'least_squares'
+        new.warm_start = bool(warm_start)
+        new._set_output(directions, reverse_ratio, thrust_exponent, full_scale)
+        if not new.warm_start:
+            new._warm = None
+        return new
+
+    def with_fault_bounds(self, fault_bounds):
+        """Return a copy with fault bounds s_i in force; this allocator is left as it was.
+
+        Checks and refusals as ``set_fault_bounds`` (a ValueError leaves nothing changed):
+        a caller can try a fault state before it commits to it.
+        """
+        new = self._copy()
+        new.set_fault_bounds(fault_bounds)
+        return new
+
+    def _copy(self):
+        new = copy.copy(self)
+        new._states = OrderedDict(self._states)
+        return new
 
     # -- fault state -----------------------------------------------------------------------
     def set_fault_bounds(self, fault_bounds):
@@ -367,6 +400,20 @@ def _check_B(B):
     if np.linalg.matrix_rank(B) < 3:
         raise ValueError(f'B must have full row rank 3 when healthy, got {B.tolist()}')
     return B
+
+
+def _check_iterations(max_iterations):
+    if not isinstance(max_iterations, (int, float, np.integer, np.floating)) or \
+            isinstance(max_iterations, bool) or not math.isfinite(max_iterations) or \
+            int(max_iterations) != max_iterations or max_iterations < 0:
+        raise ValueError(f'max_iterations must be an integer >= 0, got {max_iterations!r}')
+    return int(max_iterations)
+
+
+def _check_mode(mode):
+    if mode not in MODES:
+        raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+    return mode
 
 
 def _check_open_unit(x, name):

@@ -72,6 +72,7 @@ TOL_GAUGE = 1e-12
 #: the W_v least-squares optimum and the unweighted one agree to ~TOL_NEAR times the problem's
 #: sensitivity, while a weak W_v direction would make the stage-1 test blind.
 TOL_NEAR = 1e-9
+_MISSING = object()
 
 _LAYOUTS = {}
 
@@ -194,7 +195,6 @@ class FaultState:
         self._svd = None
         self._fp = None
         self._expand_idx = al
-        self._maps = {}
         if na == 0:
             self.rank = 0
             self.extent = 0.0
@@ -213,19 +213,18 @@ class FaultState:
         if layout.max_cond * self._w_ratio > COND_MAX:
             self._batch_svd()
         self._w_of = dict(zip(al, self._w))
-        # Every free set's maps at once (closed_form.batch_sets, NumPy, with the state): a
-        # pattern met for the first time costs only its own rows (pattern_rows). Outside Phi a
-        # W_v other than I has maps of its own.
+        # Every free set's maps with the state (closed_form.batch_sets, NumPy element-wise, the
+        # same bits as the scalar closed form), so that a pattern met for the first time costs
+        # only its own rows (pattern_rows). Outside Phi a W_v other than I has maps of its own.
         self._free_id = _layout(na)[3].tolist()
-        masks = _layout(na)[4]
-        self._set_lists = {}
+        self._set_maps = {}
         self._sets = batch_sets(
             layout, al, self._w,
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
-            self._w_ratio, masks, REL)
+            self._w_ratio, _layout(na)[4], REL)
         # Steps 1-2 (eq. 13): the all-free pattern's closed form is the weighted pseudoinverse.
-        if self.rank == 3 and self._sets[True][4][-1]:
+        if self.rank == 3 and self._maps_of(True, (1 << na) - 1) is not None:
             c = self.coefficients(self.free_key, True)
             P = [c[j * ROW:j * ROW + 3] for j in range(na)]
             rel = self._rel(alive_mask, na, True)
@@ -450,53 +449,58 @@ class FaultState:
         cache = self._patterns_in if inside else self._patterns_out
         c = cache.get(key)
         if c is None:
-            side = inside or self._identity_W
             k = self._index[key]
-            f = self._free_id[k]
-            KG, KGa, M, Ma, ok, rel = self._sets[side]
-            if ok[f]:
-                maps = self._set_lists.get((side, f))
-                if maps is None:
-                    kg, kga = KG[f].tolist(), KGa[f].tolist()
-                    maps = self._set_lists[(side, f)] = (kg, kga, kg, kga, M[f].tolist(),
-                                                         Ma[f].tolist())
-                c = tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, maps,
-                                       float(rel[f])))
+            entry = self._maps_of(inside or self._identity_W, self._free_id[k])
+            if entry is not None:
+                c = tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, *entry))
             else:
                 c = tuple(self.batch_side(inside)[0][k].ravel().tolist())
             cache[key] = c
         return c
 
-    def python_rows(self, key, inside=True):
-        """Return pattern ``key``'s rows by ``closed_form.pattern_rows``, one at a time.
+    def _maps_of(self, side, f):
+        """Return (maps, rel) of free set ``f`` (local mask) for pattern_rows, or None (SVD's)."""
+        entry = self._set_maps.get((side, f), _MISSING)
+        if entry is _MISSING:
+            KG, KGa, M, Ma, ok, rel = self._sets[side]
+            entry = None
+            if ok[f]:
+                kg, kga = KG[f].tolist(), KGa[f].tolist()
+                entry = ((kg, kga, kg, kga, M[f].tolist(), Ma[f].tolist()), float(rel[f]))
+            self._set_maps[(side, f)] = entry
+        return entry
 
-        With the maps from ``free_set_maps`` / ``ls_state_maps``, one set at a time: the
-        definition of what ``batch_sets`` computes for every set at once (the same bits:
-        tested); None for a free set closed_form does not solve.
-        """
+    def _scalar_maps(self, key, inside):
+        """Return (maps, rel) of ``key``'s free set by the scalar closed form, or None."""
         ok = self._python_ok(key, inside)
-        if ok is not None:
-            mask, nfree = ok
-            plain = inside or self._identity_W
-            maps = self._maps.get((mask, plain))
-            if maps is None:
-                if nfree < 3:
-                    # Weight-free part shared by every fault state of the allocator.
-                    shared = self.layout.ls_cache
-                    ls = shared.get((mask, plain))
-                    if ls is None:
-                        ls = shared[(mask, plain)] = ls_set_maps(
-                            self.layout.members[mask], self.layout.cols,
-                            self._Q[plain], self._absQ[plain])
-                    maps = ls_state_maps(ls, self._w_of, self.alive)
-                else:
-                    free = [j for j, k in enumerate(key) if k == 0]
-                    maps = free_set_maps(free, self._cols, self._w, self._Q[plain],
-                                         self._absQ[plain])
-                self._maps[(mask, plain)] = maps
-            return tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, maps,
-                                      self._rel(mask, nfree, inside)))
-        return None
+        if ok is None:
+            return None
+        mask, nfree = ok
+        plain = inside or self._identity_W
+        if nfree < 3:
+            # Weight-free part shared by every fault state of the allocator.
+            shared = self.layout.ls_cache
+            ls = shared.get((mask, plain))
+            if ls is None:
+                ls = shared[(mask, plain)] = ls_set_maps(
+                    self.layout.members[mask], self.layout.cols, self._Q[plain],
+                    self._absQ[plain])
+            maps = ls_state_maps(ls, self._w_of, self.alive)
+        else:
+            free = [j for j, k in enumerate(key) if k == 0]
+            maps = free_set_maps(free, self._cols, self._w, self._Q[plain], self._absQ[plain])
+        return maps, self._rel(mask, nfree, inside)
+
+    def python_rows(self, key, inside=True):
+        """Return pattern ``key``'s rows by the scalar closed form alone, or None (SVD's).
+
+        The maps from ``free_set_maps`` / ``ls_state_maps`` for this one set: the definition
+        of what ``batch_sets`` computes for every set at once (the same bits: tested).
+        """
+        entry = self._scalar_maps(key, inside)
+        if entry is None:
+            return None
+        return tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, *entry))
 
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""

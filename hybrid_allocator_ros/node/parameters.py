@@ -6,15 +6,12 @@ candidate allocator and node settings from the merged set, and keep them only if
 """
 
 from array import array
-from collections import OrderedDict
-import copy
 from dataclasses import dataclass
 import math
 import time
 
 from hybrid_allocator_ros.allocation import HybridAllocator
 from hybrid_allocator_ros.allocation import MODES
-from hybrid_allocator_ros.allocation import OutputStage
 from hybrid_allocator_ros.allocation.allocator import WV_COND_MAX
 from hybrid_allocator_ros.allocation.solver import COND_MAX
 from hybrid_allocator_ros.node import vehicle
@@ -577,50 +574,33 @@ def _with_fault_state(candidate):
 
     The core refuses a fault state it cannot allocate exactly (``set_fault_bounds``); that
     must refuse the parameter change, not fail after it was accepted. The state goes in force
-    on a copy of the allocator with its own cache, so the live one is untouched.
+    on a copy of the allocator (``with_fault_bounds``), so the live one is untouched.
     """
     allocator = candidate.allocator
     if np.array_equal(candidate.fault_bounds, allocator.fault_bounds):
         return candidate
-    trial = copy.copy(allocator)
-    if isinstance(getattr(allocator, '_states', None), OrderedDict):
-        trial._states = OrderedDict(allocator._states)
     start = time.perf_counter()
-    trial.set_fault_bounds(candidate.fault_bounds)
+    candidate.allocator = allocator.with_fault_bounds(candidate.fault_bounds)
     candidate.fault_state_seconds = time.perf_counter() - start
-    candidate.allocator = trial
     return candidate
 
 
 def derive(allocator, values, geometry=None, n=PAPER_N):
     """Return a copy of ``allocator`` with new solver and output parameters, or None.
 
-    The copy takes tol, max_iterations, mode, warm_start and the output stage from
-    ``values`` and shares the fault states of ``allocator`` (nothing rebuilt); None when the
-    core does not have the attributes this relies on (then the caller builds anew).
     For a change that leaves the fault-state parameters alone (tol, max_iterations, mode,
     warm_start, directions, reverse_ratio, thrust_exponent, full_scale): building anew would
-    put every cached fault state through its build again (issue 9). The copy shares the cache
-    with ``allocator``, which the node discards once the copy is in force.
+    put every cached fault state through its build again (issue 9), so the core's
+    ``with_options`` makes a copy that shares them; the node discards ``allocator`` once the
+    copy is in force. None when the core offers no ``with_options`` (the caller builds anew).
     """
-    kwargs = allocator_kwargs(values, geometry, n)
-    needed = ('tol', 'max_iterations', 'mode', 'warm_start', 'output', '_setpoints',
-              '_approximate')
-    if not all(hasattr(allocator, a) for a in needed):
+    if not hasattr(allocator, 'with_options'):
         return None
-    output_kwargs = {k: kwargs[k] for k in ('directions', 'reverse_ratio', 'thrust_exponent',
-                                            'full_scale', 'u_min', 'u_max') if k in kwargs}
-    new = copy.copy(allocator)
-    new.tol = kwargs['tol']
-    new.max_iterations = kwargs['max_iterations']
-    new.mode = kwargs['mode']
-    new._approximate = kwargs['mode'] != 'least_squares'
-    new.warm_start = kwargs['warm_start']
-    new.output = OutputStage(n, **output_kwargs)
-    new._setpoints = new.output._setpoints
-    if not new.warm_start:
-        new.reset()
-    return new
+    kwargs = allocator_kwargs(values, geometry, n)
+    return allocator.with_options(
+        kwargs['tol'], kwargs['max_iterations'], kwargs['mode'], kwargs['warm_start'],
+        **{k: kwargs[k] for k in ('directions', 'reverse_ratio', 'thrust_exponent',
+                                  'full_scale') if k in kwargs})
 
 
 def build(values, message_bounds=None, description=None):
