@@ -605,3 +605,24 @@ def test_with_fault_bounds_tries_a_state_without_touching_the_original():
     with pytest.raises(ValueError, match=r'\[0, 1\]'):
         alloc.with_fault_bounds([1.0, 1.5, 1.0, 1.0])
     assert alloc.fault_bounds.tolist() == [1.0] * 4
+
+
+@pytest.mark.parametrize('p', [1.0, 2.0, 0.5])
+def test_generated_setpoints_equal_their_plain_form(p):
+    """The output stage's generated rule against codegen.setpoints_plain, over many u."""
+    rng = np.random.default_rng(239)
+    for asymmetric in (False, True):
+        n = 5
+        kwargs = {'directions': rng.choice([-1.0, 1.0], n), 'thrust_exponent': p,
+                  'full_scale': int(rng.integers(1, 2000))}
+        if asymmetric:
+            kwargs.update(u_min=-rng.uniform(0.2, 1.0, n), u_max=rng.uniform(0.5, 1.0, n))
+        else:
+            kwargs['reverse_ratio'] = rng.uniform(0.3, 1.5, n)
+        out = OutputStage(n, **kwargs)
+        assert out.source.startswith('# step 4 output rule')
+        us = rng.uniform(-1.2, 1.2, (2000, n))
+        us[:50] = 0.0
+        us[50:100] = rng.choice([-1.0, 1.0, 0.5, -0.5], (50, n))
+        for u in us.tolist():
+            assert out.setpoints(u) == codegen.setpoints_plain(u, *out.rule), u

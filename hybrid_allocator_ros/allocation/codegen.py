@@ -38,14 +38,50 @@ def compiled(kind, n):
     """
     fn = _CACHE.get((kind, n))
     if fn is None:
-        source = SOURCES[kind](n)
-        scope = {}
-        # The one exec of the package: every generated source is built in this module.
-        exec(compile(source, f'<hybrid_allocator:{kind}{n}>', 'exec'), scope)  # noqa: S102
-        fn = scope[kind]
-        fn.source = source
-        _CACHE[(kind, n)] = fn
+        fn = _CACHE[(kind, n)] = _compile(SOURCES[kind](n), kind, f'{kind}{n}')
     return fn
+
+
+def _compile(source, name, label):
+    scope = {}
+    # The one exec of the package: every generated source is built in this module.
+    exec(compile(source, f'<hybrid_allocator:{label}>', 'exec'), scope)  # noqa: S102
+    fn = scope[name]
+    fn.source = source
+    return fn
+
+
+def setpoints(directions, fwd, rev, inv_p, fs, signs):
+    """Return the generated step 4 output rule (output.py) for one output stage.
+
+    One expression per thruster with the constants inlined (see ``setpoints_plain``, the
+    rule itself): it runs on every message, and a generic per-thruster loop costs several
+    times the arithmetic. Compiled when an output stage is built, never per call.
+    """
+    return _compile(setpoints_source(directions, fwd, rev, inv_p, fs, signs), 'setpoints',
+                    'setpoints')
+
+
+def setpoints_source(directions, fwd, rev, inv_p, fs, signs):
+    """Source of setpoints(u0, ..): ``setpoints_plain`` with its constants inlined."""
+    n = len(directions)
+    args = ', '.join(f'u{i}' for i in range(n))
+    lines = [f'# step 4 output rule, {n} thrusters: direction, thrust curve, rounding, clamp',
+             f'def setpoints({args}):']
+    for i, (d, kf, kr) in enumerate(zip(directions, fwd, rev)):
+        pos = f'{fs * kf!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kf!r} * v) ** {inv_p!r}'
+        neg = f'{fs * kr!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kr!r} * v) ** {inv_p!r}'
+        lines.append(f'    v = {d!r} * u{i}')
+        lines.append('    if v >= 0.0:')
+        lines.append(f'        c{i} = int({pos} + 0.5)')
+        lines.append(f'        c{i} = {fs} if c{i} > {fs} else c{i}')
+        lines.append('    else:')
+        lines.append('        v = -v')
+        lines.append(f'        c{i} = -int({neg} + 0.5)')
+        lines.append(f'        c{i} = -{fs} if c{i} < -{fs} else c{i}')
+    out = [f'c{i}' if k > 0 else f'-c{i}' for i, k in enumerate(signs)]
+    lines.append(f'    return [{", ".join(out)}]')
+    return '\n'.join(lines) + '\n'
 
 
 def _names(prefix, count):
@@ -162,6 +198,7 @@ def gauge_source(nf):
 
 
 SOURCES = {'step': step_source, 'pseudoinverse': pseudoinverse_source, 'gauge': gauge_source}
+# setpoints_source has its own entry point (setpoints): its constants are per output stage.
 
 
 # -- the plain rules (NumPy) ---------------------------------------------------------------
@@ -223,6 +260,26 @@ def gauge_plain(t0, t1, t2, c):
         if cand[k] > g:
             g, f = float(cand[k]), int(sign[k] * (k + 1))
     return g, f
+
+
+def setpoints_plain(u, directions, fwd, rev, inv_p, fs, signs):
+    """Plain form of the generated ``setpoints``: the step 4 output rule (output.py).
+
+    Per thruster v = direction * u; the command is round-half-away(fs * (gain * |v|)^inv_p)
+    with the forward gain for v >= 0 and the reverse gain otherwise, signed like v, clamped
+    to +-fs, then multiplied by the thruster's sign. The products are written as the
+    generated code groups them (fs * gain is one constant when inv_p is 1), so both round
+    alike.
+    """
+    out = []
+    for x, d, kf, kr, sign in zip(u, directions, fwd, rev, signs):
+        v = d * x
+        gain, mag = (kf, v) if v >= 0.0 else (kr, -v)
+        c = int((fs * gain) * mag + 0.5) if inv_p == 1.0 else int(fs * (gain * mag) ** inv_p
+                                                                  + 0.5)
+        c = min(c, fs)
+        out.append((c if v >= 0.0 else -c) * (1 if sign > 0 else -1))
+    return out
 
 
 PLAIN = {'step': step_plain, 'pseudoinverse': pseudoinverse_plain, 'gauge': gauge_plain}

@@ -33,6 +33,7 @@ import math
 
 import numpy as np
 
+from . import codegen
 from .geometry import check_box
 
 
@@ -84,10 +85,12 @@ class OutputStage:
             rev = [min(1.0, r) / r for r in self.reverse_ratio]
             directions = self.directions
             signs = [1.0] * self.n
-        self.source = _setpoints_source(directions, fwd, rev, 1.0 / p, self.full_scale, signs)
-        scope = {}
-        exec(compile(self.source, '<hybrid_allocator:setpoints>', 'exec'), scope)  # noqa: S102
-        self._setpoints = scope['setpoints']
+        #: The rule's constants: per thruster direction, forward and reverse gain and sign of
+        #: the command; 1 / thrust_exponent; full scale (codegen.setpoints_plain).
+        self.rule = (tuple(directions), tuple(fwd), tuple(rev), 1.0 / p, self.full_scale,
+                     tuple(signs))
+        self._setpoints = codegen.setpoints(*self.rule)
+        self.source = self._setpoints.source
 
     def setpoints(self, u):
         """Return the integer setpoints, as a list, for the normalised demands u.
@@ -102,30 +105,6 @@ class OutputStage:
         if len(u) != self.n:
             raise ValueError(f'u must have {self.n} values, got {len(u)}')
         return np.array(self._setpoints(*u), dtype=np.int64)
-
-
-def _setpoints_source(directions, fwd, rev, inv_p, fs, signs):
-    """Straight-line source of setpoints(u0, ..): one expression per thruster, constants inlined.
-
-    Generated because this runs on every message and generic per-thruster loops cost several
-    times more than the arithmetic itself.
-    """
-    args = ', '.join(f'u{i}' for i in range(len(directions)))
-    lines = [f'def setpoints({args}):']
-    for i, (d, kf, kr) in enumerate(zip(directions, fwd, rev)):
-        pos = f'{fs * kf!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kf!r} * v) ** {inv_p!r}'
-        neg = f'{fs * kr!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kr!r} * v) ** {inv_p!r}'
-        lines.append(f'    v = {d!r} * u{i}')
-        lines.append('    if v >= 0.0:')
-        lines.append(f'        c{i} = int({pos} + 0.5)')
-        lines.append(f'        c{i} = {fs} if c{i} > {fs} else c{i}')
-        lines.append('    else:')
-        lines.append('        v = -v')
-        lines.append(f'        c{i} = -int({neg} + 0.5)')
-        lines.append(f'        c{i} = -{fs} if c{i} < -{fs} else c{i}')
-    out = [f'c{i}' if k > 0 else f'-c{i}' for i, k in enumerate(signs)]
-    lines.append(f'    return [{", ".join(out)}]')
-    return '\n'.join(lines) + '\n'
 
 
 def _as_list(values, n, default, name):
