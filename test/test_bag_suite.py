@@ -20,6 +20,8 @@ from hybrid_allocator_ros.bag import suite
 from hybrid_allocator_ros.process import find_executable
 import pytest
 
+DATA = Path(__file__).parent / 'data'
+
 junitparser = pytest.importorskip(
     'junitparser', reason='junitparser (requirements.txt) validates the JUnit reports')
 
@@ -37,7 +39,6 @@ STAND_IN = textwrap.dedent('''\
     p.add_argument('--params-file')
     p.add_argument('--remap', action='append', default=[])
     p.add_argument('--topic-prefix')
-    p.add_argument('--plot')
     p.add_argument('--offline', action='store_true')
     p.add_argument('--storage')
     p.add_argument('--timeout')
@@ -72,10 +73,10 @@ STAND_IN = textwrap.dedent('''\
     if verdict == 'regression':
         mismatch = {{'index': 17, 'time_ns': 1700000000, 'tau': [100.0, -20.5, 3.25],
                     'golden': [120, -4, 0, 33], 'new': [121, -4, 0, 31]}}
-        if a.plot:
-            open(a.plot, 'wb').write(b'PNG')
-    elif a.plot:
-        open(a.plot, 'wb').write(b'PNG')
+    if spec.get('output_from'):
+        # What replay_bag commits on a comparison regression: its output bag.
+        import shutil
+        shutil.copytree(spec['output_from'], a.output)
     report = {{'input': a.input, 'golden': a.compare, 'output': a.output,
               'params_file': a.params_file, 'mode': 'offline' if a.offline else 'lockstep',
               'verdict': verdict, 'exit_code': code,
@@ -147,9 +148,7 @@ def test_a_regression_exits_1_and_the_junit_failure_names_the_first_mismatch(tmp
     make_case(tmp_path / 'bags', 'good')
     make_case(tmp_path / 'bags', 'bad', verdict='regression')
     junit = tmp_path / 'r.xml'
-    plots = tmp_path / 'plots'
-    res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--junit-xml', junit,
-                    '--plot-dir', plots)
+    res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--junit-xml', junit)
     assert res.returncode == 1, res.stderr
     xml = junitparser.JUnitXml.fromfile(str(junit))
     (s,) = list(xml)
@@ -159,8 +158,54 @@ def test_a_regression_exits_1_and_the_junit_failure_names_the_first_mismatch(tmp
     assert isinstance(failure, junitparser.Failure)
     for text in ('#17', '1700000000', '100, -20.5, 3.25', '[120, -4, 0, 33]', '[121, -4, 0, 31]'):
         assert text in failure.message
-    # Only the regressing case's plot is kept.
-    assert sorted(p.name for p in plots.iterdir()) == ['bad.png']
+
+
+def test_plot_dir_draws_the_regressing_cases_only(tmp_path, stand_in):
+    # replay_bag is never asked to plot (a passing case would pay for a plot thrown away);
+    # the suite draws a regressing case's plot from the output bag replay_bag committed.
+    sweep = DATA / 'region_sweep'
+    make_case(tmp_path, 'good', golden=False)
+    make_case(tmp_path, 'bad', golden=False, verdict='regression',
+              output_from=str(sweep / 'golden_eps_0.1'))
+    make_case(tmp_path, 'stalled', golden=False, verdict='regression')   # no output bag
+    manifest = write_manifest(tmp_path / 'suite.yaml', f"""\
+        cases:
+          - {{name: good, input: good/input, golden: {sweep}/golden}}
+          - {{name: bad, input: bad/input, golden: {sweep}/golden}}
+          - {{name: stalled, input: stalled/input, golden: {sweep}/golden}}
+        """)
+    plots, js = tmp_path / 'plots', tmp_path / 'r.json'
+    res = run_suite(manifest, '--replay-bag', stand_in, '--plot-dir', plots, '--json', js)
+    assert res.returncode == 1, res.stderr
+    cases = {c['name']: c for c in json.loads(js.read_text())['cases']}
+    assert not any('--plot' in c['command'] for c in cases.values())
+    assert [p.name for p in plots.iterdir()] == ['bad.png']
+    assert (plots / 'bad.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert [cases[n]['plot'] for n in ('good', 'bad', 'stalled')] == [
+        None, str(plots / 'bad.png'), None]
+    assert 'stalled: no plot (no output bag' in res.stderr
+
+
+def test_the_suite_plots_what_replay_bag_plots(tmp_path):
+    # The independent reference: the pairs replay_bag --plot collects while it replays.
+    from hybrid_allocator_ros.bag import plot, replay
+    from hybrid_allocator_ros.bag.topics import TopicMap
+    for case, golden, params in (('region_sweep', 'golden', 'scaling.yaml'),
+                                 ('fault_steps_s2', 'golden', 'scaling.yaml'),
+                                 ('region_sweep', 'golden_eps_0.1', None)):
+        out = tmp_path / f'{case}_{golden}.out'
+        argv = [str(DATA / case / 'input'), '--output', str(out), '--offline', '--quiet',
+                '--compare', str(DATA / case / golden), '--plot', str(tmp_path / 'p.png')]
+        argv += ['--params-file', str(DATA / 'params' / params)] if params else []
+        run = replay.Replay(replay.build_parser().parse_args(argv))
+        assert run.run() == (1 if params else 0)
+        drawn = plot.bag_plot_data(out, DATA / case / golden, TopicMap())
+        want = run.plot_data
+        assert len(want['times']) > 200
+        for key in ('times', 'golden', 'new', 'start_ns'):
+            assert drawn[key] == want[key], (case, key)
+        # The output bag also holds the start-up echo, at the first fault's time.
+        assert dict(drawn['faults']) == dict(want['faults'])
 
 
 def test_an_unusable_input_exits_2_even_next_to_a_regression(tmp_path, stand_in):
@@ -443,9 +488,6 @@ def _replay_bag_has_json():
         return False
     res = subprocess.run([exe, '--help'], capture_output=True, text=True, timeout=60)
     return '--json' in res.stdout
-
-
-DATA = Path(__file__).parent / 'data'
 
 
 @pytest.mark.skipif(not _replay_bag_has_json(), reason='replay_bag --json not there yet')

@@ -38,7 +38,6 @@ import hashlib
 import json
 import os
 from pathlib import Path
-import shutil
 import signal
 import subprocess
 import sys
@@ -277,11 +276,11 @@ def _child_setup():
 class CaseRun:
     """One running ``replay_bag`` subprocess and what it reported."""
 
-    def __init__(self, case, argv, json_path, plot_path, board):
+    def __init__(self, case, argv, json_path, output, board):
         self.case = case
         self.argv = argv
         self.json_path = json_path
-        self.plot_path = plot_path
+        self.output = output
         self.board = board
         self.proc = None
         self.stderr_tail = []
@@ -448,14 +447,16 @@ def build_parser():
     return p
 
 
-def case_argv(exe, case, stem, args, plot_path=None):
-    """Return the replay_bag command line of one case (its files are ``stem``.out/.json)."""
+def case_argv(exe, case, stem, args):
+    """Return the replay_bag command line of one case (its files are ``stem``.out/.json).
+
+    Never ``--plot``: replay_bag would draw every case's plot, passing or not; the suite draws
+    the regressing cases' plots afterwards from their output bags (``plot_regressions``).
+    """
     argv = [exe, case.input_bag, '--output', str(stem.with_suffix('.out')),
             '--json', str(stem.with_suffix('.json'))]
     if case.golden:
         argv += ['--compare', case.golden, '--tolerance', str(case.tolerance)]
-        if plot_path is not None:
-            argv += ['--plot', str(plot_path)]
     if case.params_file:
         argv += ['--params-file', case.params_file]
     for r in case.remap or ():
@@ -481,7 +482,7 @@ def suite_exit_code(results):
     return EXIT_OK
 
 
-def run_cases(cases, args, out_dir, plot_tmp, exe, board):
+def run_cases(cases, args, out_dir, exe, board):
     """Run the cases, at most ``args.jobs`` at once; return their results in case order."""
     stems = file_stems(cases)
     pending = list(cases)
@@ -491,10 +492,9 @@ def run_cases(cases, args, out_dir, plot_tmp, exe, board):
             while pending and len(running) < args.jobs:
                 case = pending.pop(0)
                 stem = out_dir / stems[case.name]
-                plot = plot_tmp / f'{stems[case.name]}.png' if plot_tmp is not None else None
-                argv = case_argv(exe, case, stem, args, plot)
-                running.append(CaseRun(case, argv, stem.with_suffix('.json'), plot,
-                                       board).start())
+                argv = case_argv(exe, case, stem, args)
+                running.append(CaseRun(case, argv, stem.with_suffix('.json'),
+                                       stem.with_suffix('.out'), board).start())
             for run in list(running):
                 run.check_deadline(args.case_timeout)
                 if run.poll() is not None:
@@ -521,6 +521,34 @@ def run_cases(cases, args, out_dir, plot_tmp, exe, board):
     finally:
         board.close()
     return [finished[c.name] for c in cases]
+
+
+def plot_regressions(pairs, plot_dir, stems):
+    """Draw ``plot_dir/STEM.png`` for each regressing case; passing cases cost nothing.
+
+    The plot is drawn from the case's output bag and its golden (``plot.bag_plot_data``: the
+    pairs ``replay_bag --plot`` draws). A regression that left no output bag (a stalled or
+    dead node: replay_bag removes its partial output) has nothing to draw, and says so.
+    """
+    for res, run in pairs:
+        if res['verdict'] != 'regression' or not run.case.golden:
+            continue
+        if not run.output.exists():
+            print(f'{PROG}: {run.case.name}: no plot (no output bag: the replay did not '
+                  'finish)', file=sys.stderr)
+            continue
+        from .bagio import BagError
+        from .plot import bag_plot_data, plot_comparison
+        from .topics import TopicMap
+        dest = plot_dir / f'{stems[run.case.name]}.png'
+        try:
+            data = bag_plot_data(run.output, run.case.golden,
+                                 TopicMap(run.case.remap, run.case.topic_prefix))
+            plot_comparison(data, dest, run.case.tolerance)
+        except (BagError, OSError, ValueError) as exc:
+            print(f'{PROG}: {run.case.name}: cannot plot ({exc})', file=sys.stderr)
+            continue
+        res['plot'] = str(dest)
 
 
 def main(argv=None):
@@ -588,21 +616,20 @@ def _main(args):
             taken = [c.name for c in selected if (out_dir / f'{stems[c.name]}.out').exists()]
             if taken:
                 raise UsageError(f'--output-dir {out_dir}: outputs of {taken} exist already')
-        plot_tmp = None
         if args.plot_dir:
-            Path(args.plot_dir).mkdir(parents=True, exist_ok=True)
-            plot_tmp = Path(tmp) / 'plots'
-            plot_tmp.mkdir()
+            # Plots are drawn after every case ran: a place they cannot go must fail first.
+            try:
+                Path(args.plot_dir).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise UsageError(f'--plot-dir {args.plot_dir}: cannot create it '
+                                 f'({exc.strerror or exc})') from exc
+            if not os.access(args.plot_dir, os.W_OK | os.X_OK):
+                raise UsageError(f'--plot-dir {args.plot_dir}: not a writable directory')
         board = ProgressBoard([c.name for c in selected], enabled=not args.quiet)
-        pairs = run_cases(selected, args, out_dir, plot_tmp, exe, board) if selected else []
-        results = []
-        for res, run in pairs:
-            if run.plot_path is not None and res['verdict'] == 'regression' \
-                    and run.plot_path.exists():
-                dest = Path(args.plot_dir) / run.plot_path.name
-                shutil.move(str(run.plot_path), dest)
-                res['plot'] = str(dest)
-            results.append(res)
+        pairs = run_cases(selected, args, out_dir, exe, board) if selected else []
+        if args.plot_dir:
+            plot_regressions(pairs, Path(args.plot_dir), file_stems(selected))
+        results = [res for res, _run in pairs]
     wall = time.monotonic() - t0
     code = suite_exit_code(results)
     title = (f'{PROG}: {shard_text}{len(results)} cases in {wall:.1f} s'
