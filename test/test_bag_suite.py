@@ -526,3 +526,13 @@ def test_an_unwritable_report_is_exit_2_before_any_case_runs(tmp_path, stand_in)
         assert f'{option} /nonexistent/dir/report: cannot write there' in res.stderr
         assert 'Traceback' not in res.stderr
         assert 'agree' not in res.stdout   # refused before the cases, not after
+
+
+def test_a_plot_dir_that_cannot_be_made_is_exit_2_before_any_case_runs(tmp_path, stand_in):
+    make_case(tmp_path / 'bags', 'a')
+    (tmp_path / 'file').write_text('')
+    res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--plot-dir',
+                    tmp_path / 'file' / 'plots')
+    assert res.returncode == 2, res.stderr
+    assert '--plot-dir' in res.stderr and 'cannot create it' in res.stderr
+    assert 'Traceback' not in res.stderr and 'agree' not in res.stdout
