@@ -31,6 +31,9 @@ PRIVATE_DOMAINS = range(60, 102)
 #: Where the per-domain lock files live (shared by every user: the domain space is machine-wide).
 LOCK_DIR_ENV = 'HYBRID_ALLOCATOR_LOCK_DIR'
 
+# (lock directory, domain) of every PrivateDomain lock this process holds now.
+_HELD = set()
+
 
 def check_domain_id(value):
     """Return ``value`` as a ROS_DOMAIN_ID int in 0..101, else raise ValueError saying why.
@@ -86,9 +89,14 @@ def ros_environment(domain_id=None, base=None):
     return env
 
 
-def _lock_dir():
-    path = os.environ.get(LOCK_DIR_ENV) or os.path.join(
+def lock_dir_path():
+    """Return the directory of the per-domain lock files (``$HYBRID_ALLOCATOR_LOCK_DIR``)."""
+    return os.environ.get(LOCK_DIR_ENV) or os.path.join(
         tempfile.gettempdir(), 'hybrid_allocator_ros-domains')
+
+
+def _lock_dir():
+    path = lock_dir_path()
     try:
         os.mkdir(path)
         # Sticky and world-writable like /tmp: every user's runs share one set of locks.
@@ -98,10 +106,20 @@ def _lock_dir():
     return path
 
 
-def _candidates(avoid):
-    """Return the private domains in the order this process tries them (never ``avoid``)."""
+def held_domains(directory=None):
+    """Return the domains this process holds a ``PrivateDomain`` lock on in ``directory``.
+
+    ``directory`` defaults to ``lock_dir_path()``: a lock in another directory keeps no
+    concurrent run out of the domain.
+    """
+    directory = lock_dir_path() if directory is None else directory
+    return frozenset(d for where, d in _HELD if where == directory)
+
+
+def _candidates(avoid, domains=PRIVATE_DOMAINS):
+    """Return ``domains`` in the order this process tries them (never ``avoid``)."""
     avoid = str(avoid).strip() if avoid is not None else None
-    choices = [d for d in PRIVATE_DOMAINS if str(d) != avoid]
+    choices = [d for d in domains if str(d) != avoid]
     # Start at a pid-dependent place so concurrent runs rarely contend for the same lock.
     start = os.getpid() % len(choices)
     return choices[start:] + choices[:start]
@@ -142,22 +160,25 @@ class PrivateDomain:
     close-on-exec: children (the node) use the domain but do not hold it. With ``probe`` (the
     default) a domain in which some participant already runs (a program that does not take
     these locks: ``domain_in_use``) is skipped too. If every domain is taken, waits up to
-    ``wait`` seconds, then raises NoPrivateDomain.
+    ``wait`` seconds, then raises NoPrivateDomain. ``domains`` narrows the choice (checked ids;
+    ``domains=[d], avoid=''`` holds exactly the domain ``d`` that a caller chose).
     """
 
-    def __init__(self, avoid=None, wait=30.0, probe=True):
+    def __init__(self, avoid=None, wait=30.0, probe=True, domains=PRIVATE_DOMAINS):
         self.avoid = os.environ.get('ROS_DOMAIN_ID') if avoid is None else avoid
         self.wait = wait
         self.probe = probe
+        self.domains = [check_domain_id(d) for d in domains]
         self.domain_id = None
         self._fd = None
+        self._where = None
 
     def acquire(self):
         """Take the lock of a free private domain; return self."""
         directory = _lock_dir()
         deadline = time.monotonic() + self.wait
         while True:
-            for domain in _candidates(self.avoid):
+            for domain in _candidates(self.avoid, self.domains):
                 path = os.path.join(directory, f'domain-{domain}.lock')
                 fd = os.open(path, os.O_RDONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
                 try:
@@ -170,9 +191,14 @@ class PrivateDomain:
                 if self.probe and domain_in_use(domain):
                     os.close(fd)
                     continue
-                self._fd, self.domain_id = fd, domain
+                self._fd, self.domain_id, self._where = fd, domain, (directory, domain)
+                _HELD.add(self._where)
                 return self
             if time.monotonic() >= deadline:
+                if self.domains != list(PRIVATE_DOMAINS):
+                    raise NoPrivateDomain(
+                        f'DDS domain(s) {self.domains} held by another run or in use on this '
+                        f'machine (locks in {directory})')
                 raise NoPrivateDomain(
                     f'all {len(PRIVATE_DOMAINS)} private DDS domains '
                     f'({PRIVATE_DOMAINS[0]}..{PRIVATE_DOMAINS[-1]}) are held by other runs or '
@@ -184,6 +210,7 @@ class PrivateDomain:
         if self._fd is not None:
             os.close(self._fd)   # closing the only fd drops the flock
             self._fd = None
+            _HELD.discard(self._where)
 
     def environment(self, base=None):
         """Return ``ros_environment`` for this domain."""
@@ -197,16 +224,6 @@ class PrivateDomain:
         """Release on exit."""
         self.release()
         return False
-
-
-def private_domain_id(avoid=None):
-    """Return a private domain id for a single short-lived use, without holding it.
-
-    Prefer ``PrivateDomain`` (held for the run); this one picks the first private domain no
-    other run holds at the moment of the call, never ``avoid`` (default $ROS_DOMAIN_ID).
-    """
-    with PrivateDomain(avoid=avoid, wait=0.0) as dom:
-        return dom.domain_id
 
 
 class Terminated(KeyboardInterrupt):

@@ -12,7 +12,6 @@ import sys
 import time
 
 from hybrid_allocator_ros.process import NodeProcess
-from hybrid_allocator_ros.process import private_domain_id
 from hybrid_allocator_ros.process import ros_environment
 import pytest
 
@@ -63,12 +62,12 @@ def test_install_tree(workspace):
     assert os.access(prefix / 'lib/hybrid_allocator_ros/hybrid_allocator', os.X_OK)
 
 
-def test_installed_node_starts_and_stops(workspace, tmp_path):
+def test_installed_node_starts_and_stops(workspace, tmp_path, private_domain):
     """What ros2 run runs: the installed script, the installed config; clean exit on SIGINT."""
     prefix = workspace / 'install' / PACKAGE
     site = next((prefix / 'lib').glob('python3*/site-packages'))
     # A domain of its own within the 0..101 Fast DDS maps to ports (ROS_DOMAIN_ID + 100 was not).
-    env = ros_environment(domain_id=private_domain_id())
+    env = ros_environment(domain_id=private_domain)
     # What sourcing install/setup.bash does for this package.
     env['PYTHONPATH'] = os.pathsep.join([str(site), env.get('PYTHONPATH', '')])
     env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(prefix), env['AMENT_PREFIX_PATH']])

@@ -17,7 +17,6 @@ from hybrid_allocator_ros.allocation import HybridAllocator
 from hybrid_allocator_ros.node import allocator_node as node_module
 from hybrid_allocator_ros.node import parameters as ros_parameters
 from hybrid_allocator_ros.process import NodeProcess
-from hybrid_allocator_ros.process import private_domain_id
 from hybrid_allocator_ros.process import ros_environment
 import numpy as np
 import pytest
@@ -543,23 +542,14 @@ def test_diagnostics_no_cap_warning_with_max_iterations_zero(client):
         assert status.level == b'\x00', status.message   # OK: healthy, nothing rejected
 
 
-def other_domain():
-    """Return a DDS domain for a second node named hybrid_allocator, apart from the first.
-
-    Within the 0..101 that Fast DDS maps to ports on Linux (ROS_DOMAIN_ID + 100 was not).
-    """
-    domain = private_domain_id(avoid=os.environ['ROS_DOMAIN_ID'])
-    assert 0 <= domain <= 101 and str(domain) != os.environ['ROS_DOMAIN_ID']
-    return domain
-
-
-def test_integers_in_parameter_file_are_doubles(tmp_path):
+def test_integers_in_parameter_file_are_doubles(tmp_path, private_domain):
     """A parameter file with ``tol: 1`` (a YAML integer) for a double parameter starts."""
     params = dict(config_parameters(), tol=1, force_scale=2, fault_bounds=[1, 1, 0, 1],
                   max_iterations=50.0, full_scale=100.0)
     path = tmp_path / 'integers.yaml'
     path.write_text(yaml.safe_dump({'hybrid_allocator': {'ros__parameters': params}}))
-    domain = other_domain()
+    # A second node named hybrid_allocator, apart from the session's (private_domain: held).
+    domain = private_domain
     proc = NodeProcess('hybrid_allocator', ros_args=['--params-file', str(path)],
                        env=ros_environment(domain_id=domain), log_path=tmp_path / 'node.log')
     with proc:
@@ -582,14 +572,14 @@ def test_integers_in_parameter_file_are_doubles(tmp_path):
         assert proc.stop() == 0
 
 
-def test_invalid_parameter_file_stops_start_up(tmp_path):
+def test_invalid_parameter_file_stops_start_up(tmp_path, private_domain):
     """An invalid value in the parameter file: exit code 1 and a message naming it."""
     bad = tmp_path / 'bad.yaml'
     bad.write_text(yaml.safe_dump({'hybrid_allocator': {'ros__parameters': dict(
         config_parameters(), fault_bounds=[1.0, 1.0, 2.0, 1.0])}}))
     log = tmp_path / 'bad.log'
     proc = NodeProcess('hybrid_allocator', ros_args=['--params-file', str(bad)],
-                       env=ros_environment(domain_id=other_domain()), log_path=log)
+                       env=ros_environment(domain_id=private_domain), log_path=log)
     with proc:
         deadline = time.monotonic() + 15.0
         while proc.running() and time.monotonic() < deadline:

@@ -13,7 +13,6 @@ import time
 from geometry_msgs.msg import Wrench
 from hybrid_allocator_ros.node import parameters as ros_parameters
 from hybrid_allocator_ros.process import NodeProcess
-from hybrid_allocator_ros.process import private_domain_id
 from hybrid_allocator_ros.process import ros_environment
 import numpy as np
 import pytest
@@ -90,9 +89,8 @@ class Peer:
         self.context.try_shutdown()
 
 
-def started(tmp_path, ros_args, namespace=''):
-    """Return (NodeProcess, domain) for the installed node with ``ros_args``."""
-    domain = private_domain_id()
+def started(tmp_path, ros_args, domain, namespace=''):
+    """Return (NodeProcess, domain) for the installed node with ``ros_args`` in ``domain``."""
     args = list(ros_args) + (['-r', f'__ns:={namespace}'] if namespace else [])
     return NodeProcess('hybrid_allocator', ros_args=args, env=ros_environment(domain_id=domain),
                        log_path=tmp_path / 'node.log'), domain
@@ -106,12 +104,13 @@ def expected(values, tau_flu):
     return settings.to_output(r.setpoints.tolist()), settings.to_output(settings.forces(r.u))
 
 
-def test_bluerov2_under_a_namespace(tmp_path):
+def test_bluerov2_under_a_namespace(tmp_path, private_domain):
     """-r __ns:=/rov with files keyed /**: the vehicle applies; N in, ArduSub order out."""
     values = ros_parameters.values_from_files(DEFAULTS, BLUEROV)
     # The watchdog off: on a loaded machine its zeros may come before the first answer.
     proc, domain = started(tmp_path, ['--params-file', DEFAULTS, '--params-file', BLUEROV,
-                                      '-p', 'input_timeout:=0.0'], namespace='/rov')
+                                      '-p', 'input_timeout:=0.0'], private_domain,
+                           namespace='/rov')
     with proc:
         peer = Peer(proc, domain, namespace='/rov')
         try:
@@ -133,14 +132,14 @@ def test_bluerov2_under_a_namespace(tmp_path):
         assert proc.stop() == 0, (tmp_path / 'node.log').read_text()[-2000:]
 
 
-def test_urdf_from_the_latched_topic(tmp_path):
+def test_urdf_from_the_latched_topic(tmp_path, private_domain):
     """thrusters.source urdf and no parameter: wrenches wait for robot_description, then go."""
     with open(URDF_FILE) as f:
         xml = f.read()
     proc, domain = started(tmp_path, [
         '--params-file', DEFAULTS, '-p', 'thrusters.source:=urdf', '-p', 'body_frame:=flu',
         '-p', 'thrusters.max_forward:=[50.01, 50.01, 50.01, 50.01]',
-        '-p', 'thrusters.max_reverse:=[40.21, 40.21, 40.21, 40.21]'])
+        '-p', 'thrusters.max_reverse:=[40.21, 40.21, 40.21, 40.21]'], private_domain)
     with proc:
         peer = Peer(proc, domain)
         try:
@@ -169,7 +168,7 @@ def test_urdf_from_the_latched_topic(tmp_path):
     assert 'thruster5_vertical1 left out' in log
 
 
-def test_set_parameters_refuses_what_the_core_refuses(tmp_path):
+def test_set_parameters_refuses_what_the_core_refuses(tmp_path, private_domain):
     """ros2 param set W_v / fault_bounds to a state the core refuses: refused with its reason.
 
     And a thruster_faults message with that state is rejected; the node keeps running on the
@@ -190,7 +189,8 @@ def test_set_parameters_refuses_what_the_core_refuses(tmp_path):
         with pytest.raises(ValueError) as info:
             HybridAllocator(**dict(kwargs, **{name: value}))
         reasons[name] = str(info.value).split(': got ')[0].split('; got ')[0]
-    proc, domain = started(tmp_path, ['--params-file', DEFAULTS, '--params-file', six])
+    proc, domain = started(tmp_path, ['--params-file', DEFAULTS, '--params-file', six],
+                           private_domain)
     with proc:
         peer = Peer(proc, domain)
         try:
@@ -223,14 +223,14 @@ def test_set_parameters_refuses_what_the_core_refuses(tmp_path):
                                            ('/**', 'hybrid_allocator'),
                                            ('/hybrid_allocator', '/**'),
                                            ('/**', '/**/hybrid_allocator')])
-def test_load_file_applies_sections_as_rclpy_does(tmp_path, first, second):
+def test_load_file_applies_sections_as_rclpy_does(tmp_path, first, second, private_domain):
     """The later section wins, wildcard or not: rclpy's own resolution is the reference."""
     path = tmp_path / 'p.yaml'
     path.write_text(f'{first}:\n  ros__parameters:\n    epsilon: 0.01\n    tol: 1.0e-6\n'
                     f'{second}:\n  ros__parameters:\n    epsilon: 0.02\n'
                     'other_node:\n  ros__parameters:\n    epsilon: 0.03\n')
     context = Context()
-    rclpy.init(context=context, domain_id=private_domain_id(),
+    rclpy.init(context=context, domain_id=private_domain,
                args=['--ros-args', '--params-file', str(path)],
                signal_handler_options=SignalHandlerOptions.NO)
     try:

@@ -9,7 +9,7 @@ import time
 
 from hybrid_allocator_ros import process
 from hybrid_allocator_ros.process import (
-    check_domain_id, NodeProcess, private_domain_id, PrivateDomain, ros_environment,
+    check_domain_id, NodeProcess, NoPrivateDomain, PrivateDomain, ros_environment,
     signals_as_exceptions, Terminated)
 import pytest
 
@@ -64,8 +64,6 @@ def lock_dir(tmp_path, monkeypatch):
 def test_private_domain_is_never_the_users(monkeypatch, lock_dir):
     for user in ('0', '60', '77', '101'):
         monkeypatch.setenv('ROS_DOMAIN_ID', user)
-        d = private_domain_id()
-        assert str(d) != user and 60 <= d <= 101
         with PrivateDomain() as dom:
             assert str(dom.domain_id) != user and 60 <= dom.domain_id <= 101
     env = ros_environment(42)
@@ -158,10 +156,10 @@ def test_a_domain_some_other_program_uses_is_skipped(lock_dir):
     assert not process.domain_in_use(first)
 
 
-def test_a_running_node_marks_its_domain_in_use(lock_dir, tmp_path):
-    # The probe against real Fast DDS: a node started without any lock, in a private domain.
-    with PrivateDomain(avoid='none', wait=0.0) as dom:
-        domain = dom.domain_id
+def test_a_running_node_marks_its_domain_in_use(private_domain, lock_dir, tmp_path):
+    # The probe against real Fast DDS: a node whose domain has no lock in lock_dir (this run
+    # holds it in the machine's lock directory, so no other run can be there).
+    domain = private_domain
     log = tmp_path / 'node.log'
     with NodeProcess('hybrid_allocator', env=ros_environment(domain), log_path=log) as node:
         deadline = time.monotonic() + 30
@@ -169,8 +167,8 @@ def test_a_running_node_marks_its_domain_in_use(lock_dir, tmp_path):
                 and time.monotonic() < deadline:
             time.sleep(0.1)
         assert process.domain_in_use(domain), log.read_text()
-        with PrivateDomain(avoid='none', wait=0.0) as other:
-            assert other.domain_id != domain
+        with pytest.raises(NoPrivateDomain):
+            PrivateDomain(avoid='', wait=0.0, domains=[domain]).acquire()
 
 
 def test_signals_as_exceptions_runs_finally_blocks():
@@ -191,11 +189,59 @@ def test_signals_as_exceptions_runs_finally_blocks():
 def test_conftest_domain_comes_from_process():
     import conftest
     domain = os.environ['ROS_DOMAIN_ID']
-    assert check_domain_id(domain) in process.DOMAIN_IDS
-    if conftest.SESSION_DOMAIN is not None:
-        assert conftest.SESSION_DOMAIN.domain_id == int(domain)
-        assert int(domain) in process.PRIVATE_DOMAINS
+    assert check_domain_id(domain) in process.DOMAIN_IDS and domain != '0'
+    assert conftest.SESSION_DOMAIN.domain_id == int(domain)
+    assert int(domain) in process.held_domains(conftest.LOCK_DIR)
     assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+
+
+def test_a_participant_outside_a_held_domain_is_refused(private_domain):
+    import rclpy
+    from rclpy.context import Context
+    with PrivateDomain() as dom:
+        free = dom.domain_id
+    # Released, so any run may take it now: no participant of the tests may go there.
+    for domain in (free, 0):
+        with pytest.raises(AssertionError, match=f'DDS domain {domain}, which this test run'):
+            rclpy.init(context=Context(), domain_id=domain)
+        with pytest.raises(AssertionError, match=f'DDS domain {domain}, which this test run'):
+            subprocess.Popen([sys.executable, '-c', ''], env=ros_environment(domain))
+    for domain in (private_domain, None):   # None: the session's, from ROS_DOMAIN_ID
+        context = Context()
+        rclpy.init(context=context, domain_id=domain)
+        context.try_shutdown()
+    subprocess.run([sys.executable, '-c', ''], env=ros_environment(private_domain), check=True)
+
+
+SESSION = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import conftest
+print(conftest.SESSION_DOMAIN.domain_id, flush=True)
+sys.stdin.readline()
+"""
+
+
+def test_two_test_runs_given_one_domain_do_not_share_it(private_domain, lock_dir):
+    # What a pytest session does first (conftest), twice at once, both given one ROS_DOMAIN_ID:
+    # the second refuses instead of hearing the first.
+    env = dict(ros_environment(private_domain), PYTHONPATH=os.pathsep.join(sys.path))
+    here = os.path.dirname(os.path.abspath(__file__))
+
+    def session():
+        return subprocess.Popen([sys.executable, '-c', SESSION, here], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=env)
+    first = session()
+    try:
+        assert first.stdout.readline().strip() == str(private_domain)
+        out, err = session().communicate(timeout=60)
+        assert out == '' and f'ROS_DOMAIN_ID={private_domain}: DDS domain(s)' in err, err
+        assert 'unset ROS_DOMAIN_ID' in err
+    finally:
+        first.communicate('\n', timeout=60)
+    out, err = session().communicate('\n', timeout=60)   # released with the first session
+    assert out.strip() == str(private_domain), err
 
 
 @pytest.mark.parametrize('argv', [
