@@ -15,6 +15,7 @@ Two kinds of data under test/data/formats/:
 
 import hashlib
 import json
+import os
 from pathlib import Path
 import shutil
 import sqlite3
@@ -369,3 +370,73 @@ def test_damaged_mcap_chunk_is_refused(tmp_path):
     file.write_bytes(bytes(data))
     with pytest.raises(BagError, match='CRC'):
         read_all(path)
+
+
+KEEPER = """
+import sys
+from hybrid_allocator_ros.bag.reader import open_input_bag
+bags = [open_input_bag(path) for path in sys.argv[1:]]
+print('open', flush=True)
+sys.stdin.readline()
+for bag in bags:
+    bag.close()
+"""
+
+
+def test_copies_of_a_killed_reader_are_removed_by_the_next(tmp_path):
+    """SIGKILL runs no clean-up; the next reader removes the copies of dead readers only."""
+    import subprocess
+    from hybrid_allocator_ros.bag import reader
+    tmp = tmp_path / 'tmp'
+    tmp.mkdir()
+    env = dict(os.environ, TMPDIR=str(tmp), PYTHONPATH=os.pathsep.join(sys.path))
+    copied = [CORPUS / n for n in ('jazzy_v9_sqlite3_wal', 'galactic_v4_sqlite3_split_file_zstd',
+                                   'jazzy_v9_mcap_file_zstd')]
+
+    def keeper(bags):
+        before = set(tmp.iterdir())
+        proc = subprocess.Popen([sys.executable, '-c', KEEPER, *map(str, bags)], env=env,
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline() == 'open\n'
+        return proc, sorted(set(tmp.iterdir()) - before)
+
+    killed, stale = keeper(copied)
+    live, held = keeper(copied[:1])
+    assert len(stale) == 3 and len(held) == 1
+    assert all(p.name.startswith(f'{reader.PRIVATE_PREFIX}{killed.pid}-') for p in stale)
+    # The decompressed mcap is unlinked once open: only its lock is left to find.
+    mcap_dir = next(p for p in stale if not any(p.glob('*.db3')))
+    assert [p.name for p in mcap_dir.iterdir()] == [reader.PRIVATE_LOCK]
+    killed.kill()
+    killed.wait()
+    assert all(p.is_dir() for p in stale)        # what a SIGKILL leaves
+    # The next process that opens a bag (one needing no copy) sweeps.
+    subprocess.run([sys.executable, '-c', 'import sys\n'
+                    'from hybrid_allocator_ros.bag.reader import open_input_bag\n'
+                    'open_input_bag(sys.argv[1]).close()', str(CORPUS / 'humble_v5_mcap')],
+                   env=env, check=True, timeout=60)
+    assert not any(p.exists() for p in stale)
+    assert held[0].is_dir() and any(held[0].glob('*.db3-wal'))   # a live reader's: untouched
+    live.communicate('\n', timeout=60)
+    assert live.returncode == 0 and list(tmp.iterdir()) == []
+
+
+def test_a_sweep_leaves_what_is_not_a_dead_readers(tmp_path):
+    from hybrid_allocator_ros.bag import reader
+    dead = subprocess_pid_that_has_exited()
+    keep = [tmp_path / 'other_dir', tmp_path / f'{reader.PRIVATE_PREFIX}{os.getpid()}-alive',
+            tmp_path / f'.{reader.PRIVATE_PREFIX}{os.getpid()}-staging']
+    gone = [tmp_path / f'.{reader.PRIVATE_PREFIX}{dead}-staging',
+            tmp_path / f'{reader.PRIVATE_PREFIX}{dead}-removing']
+    for p in keep + gone:
+        p.mkdir()
+    (tmp_path / f'{reader.PRIVATE_PREFIX}file').write_text('')
+    assert sorted(reader.sweep_private_dirs(tmp_path)) == sorted(gone)
+    assert all(p.is_dir() for p in keep)
+
+
+def subprocess_pid_that_has_exited():
+    import subprocess
+    proc = subprocess.Popen([sys.executable, '-c', ''])
+    proc.wait()
+    return proc.pid

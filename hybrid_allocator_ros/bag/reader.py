@@ -19,8 +19,19 @@ How it matches rosbag2 rather than rosbags (see docs/bag_formats.md):
   temporary directory and read there, so the committed-but-uncheckpointed messages in the WAL
   are read too; a clean sqlite file is opened ``immutable=1`` (no lock, no -shm created).
   FILE-compressed storage is decompressed into that private directory.
+
+The private directory cleans up after itself, even after SIGKILL or a power cut, when no code
+runs. It is ``$TMPDIR/hybrid_allocator_bag-<pid>-XXXXXXXX`` (mode 0700) holding
+``.reader.lock``, ``flock``ed by its reader from before the directory gets that name (it is
+renamed into place) until ``close()``; the kernel drops the lock when the process ends, however
+it ends. The first bag a process opens removes every such directory of the same user whose
+lock it can take: those of dead readers only, never a live reader's (``sweep_private_dirs``).
+A decompressed mcap file is unlinked as soon as it is open (reading goes on through the open
+file), so a killed reader leaves at most its copies of sqlite files (sqlite reopens them by
+name, with their -wal and -shm) until that next open.
 """
 
+import fcntl
 import heapq
 import os
 from pathlib import Path
@@ -51,6 +62,91 @@ COMPRESSION_FORMATS = ('', 'zstd')
 COMPRESSION_MODES = ('', 'NONE', 'FILE', 'MESSAGE')
 COMPRESSED_SUFFIX = '.zstd'
 REINDEX_HINT = 'rebuild it with `ros2 bag reindex <bag directory> <storage id>`'
+
+
+#: Name prefix of the private directories in $TMPDIR (then ``<pid>-`` and a random part).
+PRIVATE_PREFIX = 'hybrid_allocator_bag-'
+#: A file in every private directory, flock'ed by its reader while the directory is in use.
+PRIVATE_LOCK = '.reader.lock'
+_swept = False
+
+
+def sweep_private_dirs(directory=None):
+    """Remove the private directories of dead readers in ``directory`` ($TMPDIR); return them.
+
+    A directory is removed only if it is this user's and its ``PRIVATE_LOCK`` can be taken (no
+    live reader holds it). One without a lock file (a staging directory, ``.`` + prefix, whose
+    reader was killed before the rename, or one killed while removing it) is removed when the
+    pid in its name is gone.
+    """
+    directory = tempfile.gettempdir() if directory is None else directory
+    removed = []
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        staging = entry.name.startswith('.' + PRIVATE_PREFIX)
+        if not (staging or entry.name.startswith(PRIVATE_PREFIX)):
+            continue
+        try:
+            if not entry.is_dir(follow_symlinks=False) or \
+                    entry.stat(follow_symlinks=False).st_uid != os.getuid():
+                continue
+        except OSError:
+            continue
+        lock = os.path.join(entry.path, PRIVATE_LOCK)
+        if os.path.lexists(lock):
+            if not _lock_free(lock):
+                continue
+        elif _pid_alive(entry.name.lstrip('.')[len(PRIVATE_PREFIX):].split('-', 1)[0]):
+            continue
+        shutil.rmtree(entry.path, ignore_errors=True)
+        removed.append(Path(entry.path))
+    return removed
+
+
+def _lock_free(path):
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False     # a live reader holds it
+    finally:
+        os.close(fd)     # the lock, if taken, goes with it
+    return True
+
+
+def _pid_alive(text):
+    try:
+        os.kill(int(text), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _private_directory():
+    """Create a private directory; return (path, fd holding its lock)."""
+    staging = tempfile.mkdtemp(prefix=f'.{PRIVATE_PREFIX}{os.getpid()}-')
+    fd = None
+    try:
+        fd = os.open(os.path.join(staging, PRIVATE_LOCK),
+                     os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        # Under its final name only once locked: a sweep never sees it unlocked.
+        path = os.path.join(os.path.dirname(staging), os.path.basename(staging)[1:])
+        os.rename(staging, path)
+    except BaseException:
+        if fd is not None:
+            os.close(fd)
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return path, fd
 
 
 class TopicInfo(NamedTuple):
@@ -441,8 +537,13 @@ class InputBag:
         self.metadata_version = None
         self.compression = ''
         self._private = None
+        self._private_fd = None
         self._storages = []
         self._formats = {}
+        global _swept
+        if not _swept:
+            _swept = True
+            sweep_private_dirs()
         try:
             self._open()
         except OSError as exc:
@@ -454,7 +555,7 @@ class InputBag:
 
     def _private_dir(self):
         if self._private is None:
-            self._private = tempfile.mkdtemp(prefix='hybrid_allocator_bag_')
+            self._private, self._private_fd = _private_directory()
         return self._private
 
     def _open(self):
@@ -530,6 +631,8 @@ class InputBag:
                 self._storages.append(_SqliteFile(path, open_path, self._private_dir))
             else:
                 self._storages.append(_McapFile(path, open_path))
+                if open_path != path:
+                    os.unlink(open_path)   # read through the open file; nothing to leave
 
     def _check(self, expected, info, where):
         found = {}
@@ -625,6 +728,9 @@ class InputBag:
         if self._private is not None:
             shutil.rmtree(self._private, ignore_errors=True)
             self._private = None
+        if self._private_fd is not None:
+            os.close(self._private_fd)   # after the removal: a sweep never races it
+            self._private_fd = None
 
     def __enter__(self):
         """Use as a context manager."""
