@@ -140,6 +140,8 @@ def test_every_case_agrees_exit_0_with_junit_and_json(tmp_path, stand_in):
     cases = [c for s in xml for c in s]
     assert [c.name for c in cases] == ['a', 'b', 'c']
     assert all(c.is_passed for c in cases)
+    assert all('counts: {"/wrench_cmd": {"stored": 100, "replayed": 100}}' in c.system_out
+               and 'command: [' in c.system_out for c in cases)
     report = json.loads(js.read_text())
     assert report['exit_code'] == 0 and [c['verdict'] for c in report['cases']] == ['agree'] * 3
 
@@ -236,6 +238,23 @@ def test_a_replay_bag_without_its_report_is_never_a_pass(tmp_path, stand_in):
     assert res.returncode == 2
 
 
+def test_the_json_report_has_the_documented_keys_for_every_case(tmp_path, stand_in):
+    # docs/bag_suite.md is the schema: every case carries every key, reported or not.
+    doc = (Path(__file__).parent.parent / 'docs' / 'bag_suite.md').read_text()
+    para = doc.split('**`--json FILE`**', 1)[1].split('\n\n', 1)[0]
+    top = para.split('a list with one object', 1)[0]
+    per_case = para.split('did not report it):', 1)[1].split('. `exit_code` is', 1)[0]
+    import re
+    top_keys, case_keys = (re.findall(r'`(\w+)`', text) for text in (top, per_case))
+    make_case(tmp_path / 'bags', 'silent', no_json=True)
+    make_case(tmp_path / 'bags', 'fine')
+    run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--json', tmp_path / 'r.json')
+    report = json.loads((tmp_path / 'r.json').read_text())
+    assert set(report) == set(top_keys) and len(case_keys) > 15
+    for case in report['cases']:
+        assert sorted(case) == sorted(case_keys), case['name']
+
+
 def test_a_pass_with_messages_not_replayed_is_unusable(tmp_path, stand_in):
     make_case(tmp_path / 'bags', 'short', replayed=99)
     res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--json', tmp_path / 'r.json')
@@ -316,7 +335,8 @@ def test_a_replay_bag_that_is_not_executable_is_a_usage_error(tmp_path):
     ('cases:\n  - input: a/input\n    tolerance: x\n', 3, 'tolerance must be int'),
     ('cases:\n  - input: a/input\n  - input: a/input\n', 3, 'used twice'),
     ('cases:\n  - input: a/input\n\n  - input: nowhere\n', 4, 'does not exist'),
-    ('cases:\n  - input: a/input\n    remap: [wrench]\n', 3, 'not FROM:=TO'),
+    ('cases:\n  - input: a/input\n    remap: [wrench]\n', 3, 'not of the form FROM:=TO'),
+    ('cases:\n  - input: a/input\n    remap: ["wrench:= "]\n', 3, 'has an empty side'),
     ('cases:\n  - input: a/input\n   golden: [\n', 3, 'not valid YAML'),
     ('defaults:\n  tolerance: 1\n  input: x\ncases: []\n', 3, 'unknown key'),
     ('cases: []\n', 1, 'non-empty list'),

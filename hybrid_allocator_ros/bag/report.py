@@ -1,6 +1,6 @@
 """What a suite run reports: the summary table, a JUnit XML file and a JSON file.
 
-Each case result is a dict (see ``suite.CaseResult.as_dict``) built from the case's own
+Each case result is a dict (``suite.CaseRun.result``) built from the case's own
 ``replay_bag --json`` report. JUnit: one ``testcase`` per case; a regression is a ``failure``
 whose message names the first mismatch (log time, tau, golden and new setpoints), an unusable
 input an ``error`` with the reason. Files are written atomically (a temporary file renamed).
@@ -91,8 +91,8 @@ def junit_xml(results, suite_name='replay_suite', properties=None):
         case = ET.SubElement(suite, 'testcase', classname=suite_name, name=r['name'],
                              time=f'{r["wall_time_s"]:.3f}')
         details = '\n'.join(f'{k}: {json.dumps(r.get(k))}' for k in (
-            'input', 'golden', 'params_file', 'mode', 'compared', 'beyond_tolerance',
-            'max_diff', 'first_mismatch', 'exit_code', 'command'))
+            'input', 'golden', 'params_file', 'mode', 'counts', 'compared',
+            'beyond_tolerance', 'max_diff', 'first_mismatch', 'exit_code', 'command'))
         if r['verdict'] == 'regression':
             el = ET.SubElement(case, 'failure', message=failure_message(r), type='regression')
             el.text = details

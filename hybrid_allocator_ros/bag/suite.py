@@ -49,6 +49,7 @@ import yaml
 
 from . import report
 from .progress import parse_progress, ProgressBoard
+from .topics import parse_remaps, TopicMap
 from ..process import die_with_parent, find_executable, signals_as_exceptions
 
 PROG = 'replay_suite'
@@ -120,8 +121,10 @@ def _field(path, key, key_node, node):
         items = node.value if isinstance(node, yaml.SequenceNode) else [node]
         remap = [_scalar(path, n, 'remap', ('str',)) for n in items]
         for n, r in zip(items, remap):
-            if ':=' not in r:
-                raise ManifestError(f'{_where(path, n)}: remap {r!r} is not FROM:=TO')
+            try:
+                parse_remaps([r])   # replay_bag's own rule, reported at the manifest's line
+            except ValueError as exc:
+                raise ManifestError(f'{_where(path, n)}: {exc}') from None
         return remap
     if key == 'tolerance':
         value = _scalar(path, node, key, ('int',))
@@ -361,7 +364,8 @@ class CaseRun:
                'wall_time_s': round(self.wall, 3), 'command': self.argv,
                'compared': None, 'max_diff': None, 'first_mismatch': None,
                'beyond_tolerance': None, 'tolerance': case.tolerance, 'error': None,
-               'counts': None, 'mode': None, 'plot': None}
+               'counts': None, 'mode': None, 'plot': None, 'wrenches': None,
+               'answered': None, 'rejected': None, 'unanswered': None}
         data, why = None, None
         try:
             with open(self.json_path, encoding='utf-8') as f:
@@ -416,8 +420,9 @@ def build_parser():
         prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
         description='Replay a suite of bags (a YAML manifest or a directory of cases) through\n'
         'the hybrid_allocator node, in parallel, each case its own replay_bag in its own\n'
-        'private DDS domain. Exit 0: every case passed, 1: a regression, 2: unusable input\n'
-        'or usage, 130: interrupted.')
+        'private DDS domain. Exit 0: every case passed, 1: a regression, 2: an unusable\n'
+        'input or usage (also beside a regression: the suite has no verdict), 130:\n'
+        'interrupted.')
     p.add_argument('suite', metavar='MANIFEST|DIR', help='YAML manifest or directory of cases')
     p.add_argument('--jobs', '-j', type=int, default=os.cpu_count() or 1, metavar='N',
                    help='cases run at once (default: the number of cores, %(default)s)')
@@ -429,7 +434,8 @@ def build_parser():
     p.add_argument('--junit-xml', metavar='FILE', help='write a JUnit XML report')
     p.add_argument('--json', metavar='FILE', help='write a JSON report')
     p.add_argument('--plot-dir', metavar='DIR',
-                   help="write each regressing case's plot here (NAME.png)")
+                   help="write each regressing case's plot here (NAME.png; passing cases "
+                   'are not plotted)')
     p.add_argument('--output-dir', metavar='DIR',
                    help="keep each case's output bag and JSON report here (default: a "
                    'temporary directory, removed at the end)')
@@ -539,7 +545,6 @@ def plot_regressions(pairs, plot_dir, stems):
             continue
         from .bagio import BagError
         from .plot import bag_plot_data, plot_comparison
-        from .topics import TopicMap
         dest = plot_dir / f'{stems[run.case.name]}.png'
         try:
             data = bag_plot_data(run.output, run.case.golden,
