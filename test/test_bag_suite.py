@@ -56,7 +56,9 @@ STAND_IN = textwrap.dedent('''\
             sys.exit(130)
 
         signal.signal(signal.SIGINT, cleanup)
-        open(spec['hang'] + '.pid', 'w').write(str(os.getpid()))
+        # Renamed into place: the test reads it as soon as it exists, never half written.
+        open(spec['hang'] + '.pid.tmp', 'w').write(str(os.getpid()))
+        os.rename(spec['hang'] + '.pid.tmp', spec['hang'] + '.pid')
         time.sleep(120)
     total = 100
     for done in (25, 50, 75, 100):
