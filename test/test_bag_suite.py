@@ -20,6 +20,8 @@ from hybrid_allocator_ros.bag import suite
 from hybrid_allocator_ros.process import find_executable
 import pytest
 
+DATA = Path(__file__).parent / 'data'
+
 junitparser = pytest.importorskip(
     'junitparser', reason='junitparser (requirements.txt) validates the JUnit reports')
 
@@ -37,7 +39,6 @@ STAND_IN = textwrap.dedent('''\
     p.add_argument('--params-file')
     p.add_argument('--remap', action='append', default=[])
     p.add_argument('--topic-prefix')
-    p.add_argument('--plot')
     p.add_argument('--offline', action='store_true')
     p.add_argument('--storage')
     p.add_argument('--timeout')
@@ -55,7 +56,9 @@ STAND_IN = textwrap.dedent('''\
             sys.exit(130)
 
         signal.signal(signal.SIGINT, cleanup)
-        open(spec['hang'] + '.pid', 'w').write(str(os.getpid()))
+        # Renamed into place: the test reads it as soon as it exists, never half written.
+        open(spec['hang'] + '.pid.tmp', 'w').write(str(os.getpid()))
+        os.rename(spec['hang'] + '.pid.tmp', spec['hang'] + '.pid')
         time.sleep(120)
     total = 100
     for done in (25, 50, 75, 100):
@@ -72,10 +75,10 @@ STAND_IN = textwrap.dedent('''\
     if verdict == 'regression':
         mismatch = {{'index': 17, 'time_ns': 1700000000, 'tau': [100.0, -20.5, 3.25],
                     'golden': [120, -4, 0, 33], 'new': [121, -4, 0, 31]}}
-        if a.plot:
-            open(a.plot, 'wb').write(b'PNG')
-    elif a.plot:
-        open(a.plot, 'wb').write(b'PNG')
+    if spec.get('output_from'):
+        # What replay_bag commits on a comparison regression: its output bag.
+        import shutil
+        shutil.copytree(spec['output_from'], a.output)
     report = {{'input': a.input, 'golden': a.compare, 'output': a.output,
               'params_file': a.params_file, 'mode': 'offline' if a.offline else 'lockstep',
               'verdict': verdict, 'exit_code': code,
@@ -139,6 +142,8 @@ def test_every_case_agrees_exit_0_with_junit_and_json(tmp_path, stand_in):
     cases = [c for s in xml for c in s]
     assert [c.name for c in cases] == ['a', 'b', 'c']
     assert all(c.is_passed for c in cases)
+    assert all('counts: {"/wrench_cmd": {"stored": 100, "replayed": 100}}' in c.system_out
+               and 'command: [' in c.system_out for c in cases)
     report = json.loads(js.read_text())
     assert report['exit_code'] == 0 and [c['verdict'] for c in report['cases']] == ['agree'] * 3
 
@@ -147,9 +152,7 @@ def test_a_regression_exits_1_and_the_junit_failure_names_the_first_mismatch(tmp
     make_case(tmp_path / 'bags', 'good')
     make_case(tmp_path / 'bags', 'bad', verdict='regression')
     junit = tmp_path / 'r.xml'
-    plots = tmp_path / 'plots'
-    res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--junit-xml', junit,
-                    '--plot-dir', plots)
+    res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--junit-xml', junit)
     assert res.returncode == 1, res.stderr
     xml = junitparser.JUnitXml.fromfile(str(junit))
     (s,) = list(xml)
@@ -159,8 +162,54 @@ def test_a_regression_exits_1_and_the_junit_failure_names_the_first_mismatch(tmp
     assert isinstance(failure, junitparser.Failure)
     for text in ('#17', '1700000000', '100, -20.5, 3.25', '[120, -4, 0, 33]', '[121, -4, 0, 31]'):
         assert text in failure.message
-    # Only the regressing case's plot is kept.
-    assert sorted(p.name for p in plots.iterdir()) == ['bad.png']
+
+
+def test_plot_dir_draws_the_regressing_cases_only(tmp_path, stand_in):
+    # replay_bag is never asked to plot (a passing case would pay for a plot thrown away);
+    # the suite draws a regressing case's plot from the output bag replay_bag committed.
+    sweep = DATA / 'region_sweep'
+    make_case(tmp_path, 'good', golden=False)
+    make_case(tmp_path, 'bad', golden=False, verdict='regression',
+              output_from=str(sweep / 'golden_eps_0.1'))
+    make_case(tmp_path, 'stalled', golden=False, verdict='regression')   # no output bag
+    manifest = write_manifest(tmp_path / 'suite.yaml', f"""\
+        cases:
+          - {{name: good, input: good/input, golden: {sweep}/golden}}
+          - {{name: bad, input: bad/input, golden: {sweep}/golden}}
+          - {{name: stalled, input: stalled/input, golden: {sweep}/golden}}
+        """)
+    plots, js = tmp_path / 'plots', tmp_path / 'r.json'
+    res = run_suite(manifest, '--replay-bag', stand_in, '--plot-dir', plots, '--json', js)
+    assert res.returncode == 1, res.stderr
+    cases = {c['name']: c for c in json.loads(js.read_text())['cases']}
+    assert not any('--plot' in c['command'] for c in cases.values())
+    assert [p.name for p in plots.iterdir()] == ['bad.png']
+    assert (plots / 'bad.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert [cases[n]['plot'] for n in ('good', 'bad', 'stalled')] == [
+        None, str(plots / 'bad.png'), None]
+    assert 'stalled: no plot (no output bag' in res.stderr
+
+
+def test_the_suite_plots_what_replay_bag_plots(tmp_path):
+    # The independent reference: the pairs replay_bag --plot collects while it replays.
+    from hybrid_allocator_ros.bag import plot, replay
+    from hybrid_allocator_ros.bag.topics import TopicMap
+    for case, golden, params in (('region_sweep', 'golden', 'scaling.yaml'),
+                                 ('fault_steps_s2', 'golden', 'scaling.yaml'),
+                                 ('region_sweep', 'golden_eps_0.1', None)):
+        out = tmp_path / f'{case}_{golden}.out'
+        argv = [str(DATA / case / 'input'), '--output', str(out), '--offline', '--quiet',
+                '--compare', str(DATA / case / golden), '--plot', str(tmp_path / 'p.png')]
+        argv += ['--params-file', str(DATA / 'params' / params)] if params else []
+        run = replay.Replay(replay.build_parser().parse_args(argv))
+        assert run.run() == (1 if params else 0)
+        drawn = plot.bag_plot_data(out, DATA / case / golden, TopicMap())
+        want = run.plot_data
+        assert len(want['times']) > 200
+        for key in ('times', 'golden', 'new', 'start_ns'):
+            assert drawn[key] == want[key], (case, key)
+        # The output bag also holds the start-up echo, at the first fault's time.
+        assert dict(drawn['faults']) == dict(want['faults'])
 
 
 def test_an_unusable_input_exits_2_even_next_to_a_regression(tmp_path, stand_in):
@@ -189,6 +238,23 @@ def test_a_replay_bag_without_its_report_is_never_a_pass(tmp_path, stand_in):
     assert 'no JSON report' in cases['silent']['error']
     assert cases['liar']['verdict'] == 'regression'
     assert res.returncode == 2
+
+
+def test_the_json_report_has_the_documented_keys_for_every_case(tmp_path, stand_in):
+    # docs/bag_suite.md is the schema: every case carries every key, reported or not.
+    doc = (Path(__file__).parent.parent / 'docs' / 'bag_suite.md').read_text()
+    para = doc.split('**`--json FILE`**', 1)[1].split('\n\n', 1)[0]
+    top = para.split('a list with one object', 1)[0]
+    per_case = para.split('did not report it):', 1)[1].split('. `exit_code` is', 1)[0]
+    import re
+    top_keys, case_keys = (re.findall(r'`(\w+)`', text) for text in (top, per_case))
+    make_case(tmp_path / 'bags', 'silent', no_json=True)
+    make_case(tmp_path / 'bags', 'fine')
+    run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--json', tmp_path / 'r.json')
+    report = json.loads((tmp_path / 'r.json').read_text())
+    assert set(report) == set(top_keys) and len(case_keys) > 15
+    for case in report['cases']:
+        assert sorted(case) == sorted(case_keys), case['name']
 
 
 def test_a_pass_with_messages_not_replayed_is_unusable(tmp_path, stand_in):
@@ -271,7 +337,8 @@ def test_a_replay_bag_that_is_not_executable_is_a_usage_error(tmp_path):
     ('cases:\n  - input: a/input\n    tolerance: x\n', 3, 'tolerance must be int'),
     ('cases:\n  - input: a/input\n  - input: a/input\n', 3, 'used twice'),
     ('cases:\n  - input: a/input\n\n  - input: nowhere\n', 4, 'does not exist'),
-    ('cases:\n  - input: a/input\n    remap: [wrench]\n', 3, 'not FROM:=TO'),
+    ('cases:\n  - input: a/input\n    remap: [wrench]\n', 3, 'not of the form FROM:=TO'),
+    ('cases:\n  - input: a/input\n    remap: ["wrench:= "]\n', 3, 'has an empty side'),
     ('cases:\n  - input: a/input\n   golden: [\n', 3, 'not valid YAML'),
     ('defaults:\n  tolerance: 1\n  input: x\ncases: []\n', 3, 'unknown key'),
     ('cases: []\n', 1, 'non-empty list'),
@@ -445,9 +512,6 @@ def _replay_bag_has_json():
     return '--json' in res.stdout
 
 
-DATA = Path(__file__).parent / 'data'
-
-
 @pytest.mark.skipif(not _replay_bag_has_json(), reason='replay_bag --json not there yet')
 def test_real_bags_through_the_real_node(tmp_path):
     manifest = write_manifest(tmp_path / 'suite.yaml', f"""\
@@ -484,3 +548,13 @@ def test_an_unwritable_report_is_exit_2_before_any_case_runs(tmp_path, stand_in)
         assert f'{option} /nonexistent/dir/report: cannot write there' in res.stderr
         assert 'Traceback' not in res.stderr
         assert 'agree' not in res.stdout   # refused before the cases, not after
+
+
+def test_a_plot_dir_that_cannot_be_made_is_exit_2_before_any_case_runs(tmp_path, stand_in):
+    make_case(tmp_path / 'bags', 'a')
+    (tmp_path / 'file').write_text('')
+    res = run_suite(tmp_path / 'bags', '--replay-bag', stand_in, '--plot-dir',
+                    tmp_path / 'file' / 'plots')
+    assert res.returncode == 2, res.stderr
+    assert '--plot-dir' in res.stderr and 'cannot create it' in res.stderr
+    assert 'Traceback' not in res.stderr and 'agree' not in res.stdout
