@@ -253,7 +253,7 @@ class HybridAllocator:
         Raises ValueError for a wrong length, NaN, a value outside [0, 1], or a state whose
         conditioning makes an exact allocation impossible; the state in force is then kept.
         """
-        s = _check_fault_bounds(fault_bounds, self.n)
+        s = check_fault_bounds(fault_bounds, self.n)
         sl = s.tolist()
         key = tuple(sl)
         state = self._states.get(key)
@@ -458,7 +458,11 @@ def _check_W_v(W_v):
     return W
 
 
-def _check_fault_bounds(fault_bounds, n):
+def check_fault_bounds(fault_bounds, n):
+    """Return fault bounds s_i as a float array, or raise ValueError: n finite values in [0, 1].
+
+    The one check of their form, for the core's own use and its callers (a fault message).
+    """
     try:
         s = np.array(fault_bounds, dtype=float)
     except (TypeError, ValueError):

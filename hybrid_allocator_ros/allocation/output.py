@@ -37,6 +37,12 @@ from . import codegen
 from .geometry import check_box
 
 
+#: Range of thrust_exponent p accepted (thrust ~ command^p).
+THRUST_EXPONENT_RANGE = (0.5, 4.0)
+#: Largest full_scale: the largest magnitude an Int16MultiArray element can carry.
+FULL_SCALE_MAX = 32767
+
+
 class OutputStage:
     """Map normalised thruster demands u to integer setpoints (paper section 3.4, step 4)."""
 
@@ -61,14 +67,17 @@ class OutputStage:
         except (TypeError, ValueError):
             raise ValueError(f'thrust_exponent must be a number, got {thrust_exponent!r}') \
                 from None
-        if not (math.isfinite(p) and 0.5 <= p <= 4.0):
-            raise ValueError(f'thrust_exponent must be in [0.5, 4], got {thrust_exponent!r}')
+        low, high = THRUST_EXPONENT_RANGE
+        if not (math.isfinite(p) and low <= p <= high):
+            raise ValueError(f'thrust_exponent must be in [{low:g}, {high:g}], got '
+                             f'{thrust_exponent!r}')
         self.thrust_exponent = p
         if not isinstance(full_scale, (int, float, np.integer, np.floating)) or \
                 isinstance(full_scale, bool) or not math.isfinite(full_scale) or \
                 int(full_scale) != full_scale or not (
-                1 <= int(full_scale) <= 32767):
-            raise ValueError(f'full_scale must be an integer in 1..32767, got {full_scale!r}')
+                1 <= int(full_scale) <= FULL_SCALE_MAX):
+            raise ValueError(f'full_scale must be an integer in 1..{FULL_SCALE_MAX}, got '
+                             f'{full_scale!r}')
         self.full_scale = int(full_scale)
         if asymmetric:
             lo, hi = check_box(u_min, u_max, self.n)

@@ -8,7 +8,7 @@ from array import array
 import math
 
 from geometry_msgs.msg import Wrench
-import numpy as np
+from hybrid_allocator_ros.allocation import check_fault_bounds
 from rclpy.qos import DurabilityPolicy
 from rclpy.qos import HistoryPolicy
 from rclpy.qos import QoSProfile
@@ -116,14 +116,13 @@ def tau_to_wrench(tau, force_scale=1.0, torque_scale=1.0, body_frame=FRD):
 def parse_fault_bounds(msg, n):
     """Return the s_i of a std_msgs/Float64MultiArray fault message as a numpy array.
 
-    Raises ValueError unless it holds exactly ``n`` finite values in [0, 1].
+    Raises ValueError unless it holds exactly ``n`` finite values in [0, 1]: the core's own
+    check of fault bounds (``allocation.check_fault_bounds``), named for the topic.
     """
-    s = np.asarray(msg.data, dtype=float)
-    if s.shape != (n,):
-        raise ValueError(f'thruster_faults needs {n} values, got {s.size}')
-    if not np.all(np.isfinite(s)) or np.any(s < 0.0) or np.any(s > 1.0):
-        raise ValueError(f'thruster_faults values must lie in [0, 1], got {s.tolist()!r}')
-    return s
+    try:
+        return check_fault_bounds(msg.data, n)
+    except ValueError as e:
+        raise ValueError(f'thruster_faults: {e}') from None
 
 
 def thruster_layout(n):

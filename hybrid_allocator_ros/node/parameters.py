@@ -13,6 +13,7 @@ import time
 from hybrid_allocator_ros.allocation import HybridAllocator
 from hybrid_allocator_ros.allocation import MODES
 from hybrid_allocator_ros.allocation.allocator import WV_COND_MAX
+from hybrid_allocator_ros.allocation.output import FULL_SCALE_MAX, THRUST_EXPONENT_RANGE
 from hybrid_allocator_ros.allocation.solver import COND_MAX
 from hybrid_allocator_ros.node import vehicle
 from hybrid_allocator_ros.node.messages import BODY_FRAMES
@@ -22,9 +23,6 @@ from rcl_interfaces.msg import IntegerRange
 from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.msg import ParameterType
 from rclpy.parameter import Parameter
-
-#: Largest magnitude an Int16MultiArray element can carry.
-INT16_MAX = 32767
 
 #: Upper end of max_iterations. The core finishes with an exact finite step whatever the cap,
 #: so more iterations buy no accuracy, only time inside the wrench callback.
@@ -153,10 +151,10 @@ SPECS = (
     Spec('thrust_exponent', 1.0,
          'Thrust-curve correction: 1 when the setpoint is linear in thrust, 2 when it is '
          'proportional to propeller speed (thrust ~ speed^2).',
-         0.5, 4.0),
+         *THRUST_EXPONENT_RANGE),
     Spec('full_scale', 100,
          'Setpoint for full thrust: setpoints are integers in -full_scale..+full_scale.',
-         1, INT16_MAX),
+         1, FULL_SCALE_MAX),
     Spec('body_frame', 'frd',
          'Axes of wrench_cmd and wrench_achieved: frd = the '
          "paper's body axes (x forward, y starboard, z down); flu = ROS REP-103 base_link "
