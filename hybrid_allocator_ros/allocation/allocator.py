@@ -337,10 +337,10 @@ class HybridAllocator:
         tn = max(abs(t0), abs(t1), abs(t2))
         st = self._state
         warm = self._warm
+        tried = None
         if warm is not None and not self._approximate and st.gauge:
-            r = st.warm_step(t0, t1, t2, tn, warm)
-            if r is not None:
-                ua, inside = r
+            ua, inside = st.warm_step(t0, t1, t2, tn, warm)
+            if ua.__class__ is list:
                 key = warm[1]
                 self._warm = (ua, key, warm[2], warm[3])
                 u = st.expand(ua) if st.dead else ua
@@ -348,6 +348,8 @@ class HybridAllocator:
                     u, self._setpoints(*u), 0,
                     'outside' if not inside else
                     'pseudoinverse' if key == st.free_key else 'fixed_point', self._B_rows)
+            if ua is not None:
+                tried = (ua, inside)
         iterations = 0
         key = None
         inner, f = True, None
@@ -366,7 +368,8 @@ class HybridAllocator:
             region = 'outside'
         else:
             ua, iterations, key, inside, inner, f = st.solve(t0, t1, t2, tn, warm,
-                                                             self.max_iterations, self.tol)
+                                                             self.max_iterations, self.tol,
+                                                             tried)
             if inside is None:
                 inside = not st.off_range(t0, t1, t2, tn) and \
                     _residual(st.B_rows, ua, t0, t1, t2) <= 1e3 * REL * (tn + st.extent)

@@ -32,9 +32,10 @@ _CACHE = {}
 
 
 def compiled(kind, n):
-    """Return the generated function ``kind`` ('step', 'pseudoinverse', 'gauge') for size n.
+    """Return the generated function ``kind`` ('step', 'pseudoinverse', 'gauge', 'rows').
 
-    For 'gauge', n is the number of facet normals (padded: a zero row never wins).
+    ``n`` is the number of alive thrusters; for 'gauge', of facet normals (padded: a zero row
+    never wins).
     """
     fn = _CACHE.get((kind, n))
     if fn is None:
@@ -134,6 +135,49 @@ def step_source(n):
     return '\n'.join(lines) + '\n'
 
 
+def rows_source(n):
+    """Source of rows(key, m, s, rel): a pattern's coefficient rows from its free set's maps.
+
+    ``m`` holds per thruster the set's row (K free, G saturated), its magnitude, the
+    multiplier row and its magnitude (3 each); ``s`` per thruster b_i (3), |b_i| (3), w_i,
+    lo_i, hi_i. The same arithmetic, in the same order, as ``closed_form.pattern_rows`` (its
+    plain form, with which it is tested equal bit for bit).
+    """
+    lines = [f'# coefficient rows of a saturation pattern from its free set, {n} thrusters',
+             'def rows(key, m, s, rel):',
+             f'    {", ".join(_names("k", n))}, = key']
+    ms, ss = [], []
+    for i in range(n):
+        ms += [f'm{i}_{j}' for j in range(12)]
+        ss += [f'b{i}_{j}' for j in range(6)] + [f'w{i}', f'l{i}', f'h{i}']
+    lines += [f'    {", ".join(ms)}, = m', f'    {", ".join(ss)}, = s',
+              '    t0 = t1 = t2 = a0 = a1 = a2 = 0.0']
+    for i in range(n):
+        lines += [f'    if k{i}:',
+                  f'        v = h{i} if k{i} > 0 else l{i}',
+                  f'        t0 += b{i}_0 * v', f'        t1 += b{i}_1 * v',
+                  f'        t2 += b{i}_2 * v', f'        av{i} = abs(v)',
+                  f'        a0 += b{i}_3 * av{i}', f'        a1 += b{i}_4 * av{i}',
+                  f'        a2 += b{i}_5 * av{i}']
+    for i in range(n):
+        x = [f'm{i}_{j}' for j in range(12)]
+        lines += [
+            f'    if k{i} == 0:',
+            f'        r{i} = ({x[0]}, {x[1]}, {x[2]}, -({x[0]} * t0 + {x[1]} * t1 + {x[2]} * t2), '
+            f'rel * ({x[3]} + {x[4]} + {x[5]}), rel * ({x[3]} * a0 + {x[4]} * a1 + {x[5]} * a2), '
+            f'0.0, 0.0, 0.0, 0.0, 0.0, 0.0, l{i}, h{i})',
+            '    else:',
+            f'        g0, g1, g2 = k{i} * {x[0]}, k{i} * {x[1]}, k{i} * {x[2]}',
+            f'        q0, q1, q2 = k{i} * {x[6]}, k{i} * {x[7]}, k{i} * {x[8]}',
+            f'        wb = w{i} * av{i}',
+            f'        r{i} = (g0, g1, g2, -(g0 * t0 + g1 * t1 + g2 * t2), '
+            f'rel * ({x[3]} + {x[4]} + {x[5]}), rel * ({x[3]} * a0 + {x[4]} * a1 + {x[5]} * a2), '
+            f'q0, q1, q2, wb - (q0 * t0 + q1 * t1 + q2 * t2), rel * ({x[9]} + {x[10]} + {x[11]}), '
+            f'rel * ({x[9]} * a0 + {x[10]} * a1 + {x[11]} * a2 + wb), l{i}, h{i})']
+    lines.append(f'    return {" + ".join(f"r{i}" for i in range(n))}')
+    return '\n'.join(lines) + '\n'
+
+
 def pseudoinverse_source(n):
     """Source of pseudoinverse(t0, t1, t2, tn, c) -> (u clipped, feasible, pattern).
 
@@ -197,7 +241,8 @@ def gauge_source(nf):
     return '\n'.join(lines) + '\n'
 
 
-SOURCES = {'step': step_source, 'pseudoinverse': pseudoinverse_source, 'gauge': gauge_source}
+SOURCES = {'step': step_source, 'pseudoinverse': pseudoinverse_source, 'gauge': gauge_source,
+           'rows': rows_source}
 # setpoints_source has its own entry point (setpoints): its constants are per output stage.
 
 

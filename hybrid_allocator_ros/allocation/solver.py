@@ -218,11 +218,18 @@ class FaultState:
         # only its own rows (pattern_rows). Outside Phi a W_v other than I has maps of its own.
         self._free_id = _layout(na)[3].tolist()
         self._set_maps = {}
-        self._sets = batch_sets(
+        sets = batch_sets(
             layout, al, self._w,
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
             self._w_ratio, _layout(na)[4], REL)
+        # Per set one flat row of maps (codegen 'rows' layout), listed when the set is first met.
+        self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1),
+                             maps[4], maps[5]) for side, maps in sets.items()}
+        self._state_rows = tuple(x for j in range(na) for x in (
+            *self._cols[j], *(abs(v) for v in self._cols[j]), self._w[j], self.lo[j],
+            self.hi[j]))
+        self._rows_fn = codegen.compiled('rows', na) if compiled else _rows_plain
         # Steps 1-2 (eq. 13): the all-free pattern's closed form is the weighted pseudoinverse.
         if self.rank == 3 and self._maps_of(True, (1 << na) - 1) is not None:
             c = self.coefficients(self.free_key, True)
@@ -452,22 +459,19 @@ class FaultState:
             k = self._index[key]
             entry = self._maps_of(inside or self._identity_W, self._free_id[k])
             if entry is not None:
-                c = tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, *entry))
+                c = self._rows_fn(key, entry[0], self._state_rows, entry[1])
             else:
                 c = tuple(self.batch_side(inside)[0][k].ravel().tolist())
             cache[key] = c
         return c
 
     def _maps_of(self, side, f):
-        """Return (maps, rel) of free set ``f`` (local mask) for pattern_rows, or None (SVD's)."""
+        """Return (flat maps, rel) of free set ``f`` (local mask), or None (the SVD's)."""
         entry = self._set_maps.get((side, f), _MISSING)
         if entry is _MISSING:
-            KG, KGa, M, Ma, ok, rel = self._sets[side]
-            entry = None
-            if ok[f]:
-                kg, kga = KG[f].tolist(), KGa[f].tolist()
-                entry = ((kg, kga, kg, kga, M[f].tolist(), Ma[f].tolist()), float(rel[f]))
-            self._set_maps[(side, f)] = entry
+            flat, ok, rel = self._sets[side]
+            entry = self._set_maps[(side, f)] = (flat[f].tolist(), float(rel[f])) if ok[f] \
+                else None
         return entry
 
     def _scalar_maps(self, key, inside):
@@ -517,15 +521,22 @@ class FaultState:
             u[i] = x
         return u
 
-    def solve(self, t0, t1, t2, tn, warm=None, max_iterations=20, tol=1e-9):
-        """Return (u_alive, iterations, key, inside) for the exact lexicographic optimum.
+    def solve(self, t0, t1, t2, tn, warm=None, max_iterations=20, tol=1e-9, tried=None):
+        """Return (u_alive, iterations, key, inside, inner, facet): the exact optimum.
 
-        ``tn`` is max |tau_i|; ``warm`` the previous call's (u_alive, key) or None;
+        ``tn`` is max |tau_i|; ``warm`` the previous call's (u_alive, key, ...) or None;
         ``iterations`` counts eq. 16 updates; ``inside`` is True when tau is in Phi (zero
-        residual), False when outside and None when B lost rank (the caller decides).
+        residual), False when outside and None when B lost rank (the caller decides);
+        ``inner`` whether the W_v = I rows were used, ``facet`` the gauge's facet or None.
+        ``tried``: what ``warm_step`` saw of the warm pattern (proposal, side), not redone.
         """
         if not self.lo:
             return [], 0, (), None, True, None
+        if tried is not None and tried[1] == 'outer':
+            # Proven clearly outside by one facet: no gauge; the pseudoinverse only if needed.
+            f = warm[3]
+            return self._chains(t0, t1, t2, tn, warm, f, False, False, None, None, warm[1],
+                                tried[0], max_iterations, tol) + (False, f)
         if self._gauge_fn is not None:
             # The gauge first: outside Phi the pseudoinverse cannot be feasible, and is only
             # computed should the seeds below not certify (_chains).
@@ -555,7 +566,9 @@ class FaultState:
         # the chain bookkeeping below is needed.
         first = warm[1] if warm is not None else (self.facet_keys[f] if inside is False
                                                   else ukey)
-        if self.PDAS_STEPS:
+        if tried is not None and inner:
+            out = tried[0]              # warm_step's step of the warm pattern, the same rows
+        elif self.PDAS_STEPS:
             c = patterns.get(first)
             out = step(t0, t1, t2, tn, first, c or self.coefficients(first, inner))
             if out.__class__ is list:
@@ -566,7 +579,7 @@ class FaultState:
                             max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
-        """Certify the previous call's pattern on its own: (u_alive, inside) or None.
+        """Certify the previous call's pattern on its own: (u_alive, inside), or what was seen.
 
         The common call of a smooth command (warm start, tau in the same region, rank 3, the
         least-squares mode): no pseudoinverse and no gauge. ``warm`` is the previous call's
@@ -574,32 +587,33 @@ class FaultState:
         certified with the W_v rows) one facet value beyond 1 + TOL_NEAR proves tau still
         clearly outside, since the gauge is the largest facet value; inside, a certified
         pattern whose free set spans R^3 has zero residual with the thrusters within their
-        bounds, which puts tau in Phi (to round-off). None: the full ``solve`` decides.
+        bounds, which puts tau in Phi (to round-off).
+
+        Returns (u, inside) when certified; else (proposal, side) for ``solve`` to go on from
+        (side 'outer': tau proven clearly outside; 'inner': the W_v = I rows' proposal), or
+        (None, None).
         """
         key = warm[1]
         if warm[2]:
             n0, n1, n2, k = self._facet_rows[warm[3]]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
-                return None
+                return None, None
             out = self._step_fn(t0, t1, t2, tn, key, self._patterns_out.get(key) or
                                 self.coefficients(key, False))
-            return (out, False) if out.__class__ is list else None
+            return (out, False) if out.__class__ is list else (out, 'outer')
         out = self._step_fn(t0, t1, t2, tn, key, self._patterns_in.get(key) or
                             self.coefficients(key, True))
-        if out.__class__ is list:
-            spans = self._spans.get(key)
-            if spans is None:
-                mask = sum(1 << i for i, k in zip(self.alive, key) if k == 0)
-                spans = self._spans[key] = self.layout.rank[mask] == 3
-            if spans:
-                return out, True
-        return None
+        if out.__class__ is not list:
+            return out, 'inner'
+        spans = self._spans.get(key)
+        if spans is None:
+            mask = sum(1 << i for i, k in zip(self.alive, key) if k == 0)
+            spans = self._spans[key] = self.layout.rank[mask] == 3
+        return (out, True) if spans else (None, None)
 
     def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, first, out,
                 max_iterations, tol):
         """Continue ``solve`` after the first seed's first step (``first`` proposed ``out``)."""
-        if u is None:
-            u, _, ukey = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
         lo, hi = self.lo, self.hi
         seed = self.facet_keys[f] if inside is False else ukey
         patterns = self._patterns_in if inner else self._patterns_out
@@ -609,8 +623,12 @@ class FaultState:
         # chain stopped at follows that chain's proposals for free (so a chain cut short by
         # PDAS_STEPS is continued), and stops only on a cycle.
         visited = {} if first is None else {first: out}
-        seeds = (seed,) if inside is not False else (seed, ukey)
+        # Outside Phi the clipped pseudoinverse's pattern is the last seed, computed (with u,
+        # the iteration's start) only when the chains before it did not certify.
+        seeds = (seed,) if inside is not False else (seed, None)
         for n_chain, key in enumerate(seeds if warm is None else (warm[1],) + seeds):
+            if key is None:
+                u, _, key = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
             # The first chain's first step was taken in solve.
             steps = 1 if n_chain == 0 and first is not None else 0
             seen = set()
@@ -634,7 +652,10 @@ class FaultState:
                 key = nxt
         # Step 3 proper: the fixed-point iteration (eq. 16), warm-started from the previous
         # solution, reveals saturation patterns; each new one is certified exactly.
-        uk = list(warm[0]) if warm is not None else u
+        if warm is not None:
+            uk = list(warm[0])
+        else:
+            uk = u if u is not None else self._pinv_fn(t0, t1, t2, tn, self._pinv_c)[0]
         if self._fp is None:
             self._build_fp()
         eta, fp_c, G = self._fp
@@ -707,6 +728,19 @@ class FaultState:
         cand = cand[res[cand] <= best + 1e3 * REL * (tn + self.extent)]
         k = int(cand[np.argmin(cost[cand])])
         return U[k].tolist(), self._keys[k]
+
+
+def _rows_plain(key, m, s, rel):
+    """Plain form of the generated 'rows': closed_form.pattern_rows on the same flat maps."""
+    n = len(key)
+    per = [m[12 * i:12 * i + 12] for i in range(n)]
+    kg = [r[0:3] for r in per]
+    kga = [r[3:6] for r in per]
+    st = [s[9 * i:9 * i + 9] for i in range(n)]
+    return tuple(pattern_rows(key, [r[0:3] for r in st], [r[6] for r in st],
+                              [r[7] for r in st], [r[8] for r in st],
+                              (kg, kga, kg, kga, [r[6:9] for r in per], [r[9:12] for r in per]),
+                              rel))
 
 
 def _key(u, lo, hi):
