@@ -549,14 +549,14 @@ def test_warm_step_gives_what_the_full_path_gives(n):
                                  np.sin(0.3 * k + 2.0)], axis=1)
     fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
-    full._state.warm_step = lambda *args: (None, None)
+    full._state.warm_step = lambda *args: (None, None, None)
     shortcut = 0
     for tau in taus:
         st = fast._state
         taken = st.warm_step(*(np.array(fast._row_scale) * tau).tolist(),
                              float(np.abs(np.array(fast._row_scale) * tau).max()),
                              fast._warm) if fast._warm is not None else None
-        shortcut += taken is not None and taken[0].__class__ is list
+        shortcut += taken is not None and taken[0] is not None
         a, b = fast.allocate(tau), full.allocate(tau)
         np.testing.assert_allclose(a.u, b.u, atol=1e-9)
         assert a.setpoints.tolist() == b.setpoints.tolist()

@@ -339,17 +339,16 @@ class HybridAllocator:
         warm = self._warm
         tried = None
         if warm is not None and not self._approximate and st.gauge:
-            ua, inside = st.warm_step(t0, t1, t2, tn, warm)
-            if ua.__class__ is list:
-                key = warm[1]
+            ua, key, inside = st.warm_step(t0, t1, t2, tn, warm)
+            if ua is not None:
                 self._warm = (ua, key, warm[2], warm[3])
                 u = st.expand(ua) if st.dead else ua
                 return AllocationResult(
                     u, self._setpoints(*u), 0,
                     'outside' if not inside else
                     'pseudoinverse' if key == st.free_key else 'fixed_point', self._B_rows)
-            if ua is not None:
-                tried = (ua, inside)
+            if key is not None:
+                tried = (key, inside)
         iterations = 0
         key = None
         inner, f = True, None

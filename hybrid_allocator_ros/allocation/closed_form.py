@@ -397,8 +397,10 @@ def _rank3_maps(cols, w, F, absQs):
         # Ga (one per weighting side), Ma and M: _vecmat rows of |b_i| or b_i, stacked.
         mats = [BKa if absQ is IDENTITY else _vmatmul(np.array(absQ)[None], BKa)
                 for absQ in absQs] + [np.abs(Mi), -Mi]
-        rows = _vvecmat(np.stack([aB] * (len(absQs) + 1) + [Bc])[:, None], np.stack(mats))
-        clean = _vclean(np.stack([rows[-1], K]), np.stack([rows[-2], Ka]))
+        X = np.concatenate([aB[None]] * (len(absQs) + 1) + [Bc[None]])
+        rows = _vvecmat(X[:, None], np.concatenate([m[None] for m in mats]))
+        clean = _vclean(np.concatenate((rows[-1][None], K[None])),
+                        np.concatenate((rows[-2][None], Ka[None])))
     return clean[1], Ka, clean[0], rows[-2], list(rows[:-2])
 
 

@@ -223,12 +223,15 @@ class FaultState:
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
             self._w_ratio, _layout(na)[4], REL)
-        # Per set one flat row of maps (codegen 'rows' layout), listed when the set is first met.
-        self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1),
-                             maps[4], maps[5]) for side, maps in sets.items()}
-        self._state_rows = tuple(x for j in range(na) for x in (
-            *self._cols[j], *(abs(v) for v in self._cols[j]), self._w[j], self.lo[j],
-            self.hi[j]))
+        # Per set one flat row of maps (codegen 'rows' layout), as Python floats: a pattern's
+        # first use then costs its rows alone.
+        self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1)
+                             .tolist(), maps[4], maps[5].tolist())
+                      for side, maps in sets.items()}
+        rows = []
+        for (b0, b1, b2), w, lo, hi in zip(self._cols, self._w, self.lo, self.hi):
+            rows += (b0, b1, b2, abs(b0), abs(b1), abs(b2), w, lo, hi)
+        self._state_rows = tuple(rows)
         self._rows_fn = codegen.compiled('rows', na) if compiled else _rows_plain
         # Steps 1-2 (eq. 13): the all-free pattern's closed form is the weighted pseudoinverse.
         if self.rank == 3 and self._maps_of(True, (1 << na) - 1) is not None:
@@ -470,8 +473,7 @@ class FaultState:
         entry = self._set_maps.get((side, f), _MISSING)
         if entry is _MISSING:
             flat, ok, rel = self._sets[side]
-            entry = self._set_maps[(side, f)] = (flat[f].tolist(), float(rel[f])) if ok[f] \
-                else None
+            entry = self._set_maps[(side, f)] = (flat[f], rel[f]) if ok[f] else None
         return entry
 
     def _scalar_maps(self, key, inside):
@@ -579,37 +581,49 @@ class FaultState:
                             max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
-        """Certify the previous call's pattern on its own: (u_alive, inside), or what was seen.
+        """Certify the previous call's pattern, or the one it proposes: (u, key, inside), or more.
 
-        The common call of a smooth command (warm start, tau in the same region, rank 3, the
-        least-squares mode): no pseudoinverse and no gauge. ``warm`` is the previous call's
-        (u, key, outer, facet). Its rows side needs no gauge either: outside Phi (``outer``:
-        certified with the W_v rows) one facet value beyond 1 + TOL_NEAR proves tau still
-        clearly outside, since the gauge is the largest facet value; inside, a certified
-        pattern whose free set spans R^3 has zero residual with the thrusters within their
-        bounds, which puts tau in Phi (to round-off).
+        The common call of a smooth command (warm start, rank 3, the least-squares mode): no
+        pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet). The
+        rows side needs no gauge either: outside Phi (``outer``: certified with the W_v rows)
+        one facet value beyond 1 + TOL_NEAR proves tau still clearly outside, since the gauge
+        is the largest facet value; inside, a certified pattern whose free set spans R^3 has
+        zero residual with the thrusters within their bounds, which puts tau in Phi (to
+        round-off). When the warm pattern fails, the one its update proposes (the neighbour
+        a smooth command moves to) is certified next, with the same rows.
 
-        Returns (u, inside) when certified; else (proposal, side) for ``solve`` to go on from
-        (side 'outer': tau proven clearly outside; 'inner': the W_v = I rows' proposal), or
-        (None, None).
+        Returns (u, key, inside) when certified; else (None, proposal, side) for ``solve`` to
+        go on from (side 'outer': tau proven clearly outside; 'inner': the W_v = I rows'
+        proposal of the warm pattern), or (None, None, None).
         """
         key = warm[1]
+        step = self._step_fn
         if warm[2]:
             n0, n1, n2, k = self._facet_rows[warm[3]]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
-                return None, None
-            out = self._step_fn(t0, t1, t2, tn, key, self._patterns_out.get(key) or
-                                self.coefficients(key, False))
-            return (out, False) if out.__class__ is list else (out, 'outer')
-        out = self._step_fn(t0, t1, t2, tn, key, self._patterns_in.get(key) or
-                            self.coefficients(key, True))
-        if out.__class__ is not list:
-            return out, 'inner'
+                return None, None, None
+            patterns = self._patterns_out
+            out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, False))
+            if out.__class__ is list:
+                return out, key, False
+            nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, False))
+            return (nxt, out, False) if nxt.__class__ is list else (None, out, 'outer')
+        patterns = self._patterns_in
+        out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
+        if out.__class__ is list:
+            return (out, key, True) if self._spanning(key) else (None, None, None)
+        nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, True))
+        if nxt.__class__ is list and self._spanning(out):
+            return nxt, out, True
+        return None, out, 'inner'
+
+    def _spanning(self, key):
+        """Return whether pattern ``key``'s free set spans R^3 (cached)."""
         spans = self._spans.get(key)
         if spans is None:
             mask = sum(1 << i for i, k in zip(self.alive, key) if k == 0)
             spans = self._spans[key] = self.layout.rank[mask] == 3
-        return (out, True) if spans else (None, None)
+        return spans
 
     def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, first, out,
                 max_iterations, tol):
