@@ -223,11 +223,10 @@ class FaultState:
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
             self._w_ratio, _layout(na)[4], REL)
-        # Per set one flat row of maps (codegen 'rows' layout), as Python floats: a pattern's
-        # first use then costs its rows alone.
-        self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1)
-                             .tolist(), maps[4], maps[5].tolist())
-                      for side, maps in sets.items()}
+        # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
+        # the set is first met (listing all 2^n at build would cost a fault estimate more).
+        self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1),
+                             maps[4], maps[5]) for side, maps in sets.items()}
         rows = []
         for (b0, b1, b2), w, lo, hi in zip(self._cols, self._w, self.lo, self.hi):
             rows += (b0, b1, b2, abs(b0), abs(b1), abs(b2), w, lo, hi)
@@ -473,7 +472,8 @@ class FaultState:
         entry = self._set_maps.get((side, f), _MISSING)
         if entry is _MISSING:
             flat, ok, rel = self._sets[side]
-            entry = self._set_maps[(side, f)] = (flat[f], rel[f]) if ok[f] else None
+            entry = self._set_maps[(side, f)] = (flat[f].tolist(), float(rel[f])) if ok[f] \
+                else None
         return entry
 
     def _scalar_maps(self, key, inside):
