@@ -334,7 +334,14 @@ class HybridAllocator:
         t0 *= d0
         t1 *= d1
         t2 *= d2
-        tn = max(abs(t0), abs(t1), abs(t2))
+        # max |tau_i|, without the four calls of max(abs(), ...): this runs on every message.
+        tn = t0 if t0 >= 0.0 else -t0
+        a = t1 if t1 >= 0.0 else -t1
+        if a > tn:
+            tn = a
+        a = t2 if t2 >= 0.0 else -t2
+        if a > tn:
+            tn = a
         st = self._state
         warm = self._warm
         tried = None

@@ -72,7 +72,9 @@ def setpoints_source(directions, fwd, rev, inv_p, fs, signs):
     for i, (d, kf, kr) in enumerate(zip(directions, fwd, rev)):
         pos = f'{fs * kf!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kf!r} * v) ** {inv_p!r}'
         neg = f'{fs * kr!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kr!r} * v) ** {inv_p!r}'
-        lines.append(f'    v = {d!r} * u{i}')
+        # d is +1 or -1: the product is exact, so it is written as a copy or a negation.
+        lines.append(f'    v = u{i}' if d == 1.0 else f'    v = -u{i}' if d == -1.0 else
+                     f'    v = {d!r} * u{i}')
         lines.append('    if v >= 0.0:')
         lines.append(f'        c{i} = int({pos} + 0.5)')
         lines.append(f'        c{i} = {fs} if c{i} > {fs} else c{i}')
