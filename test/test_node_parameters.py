@@ -204,11 +204,12 @@ def test_unknown_body_frame_is_refused_by_the_conversions():
 
 def test_output_messages_write_wrench_achieved_in_the_body_frame():
     """wrench_achieved carries B u back in the command's axes and units."""
+    from rclpy.serialization import deserialize_message
     out = ros_messages.OutputMessages(4)
     tau = [0.25, -0.5, 0.125]
-    _, _, frd = out.fill([0] * 4, [0.0] * 4, tau, 2.0, 8.0, 'frd')
+    frd = deserialize_message(out.fill([0] * 4, [0.0] * 4, tau, 2.0, 8.0, 'frd')[2], Wrench)
     assert (frd.force.x, frd.force.y, frd.torque.z) == (0.5, -1.0, 1.0)
-    _, _, flu = out.fill([0] * 4, [0.0] * 4, tau, 2.0, 8.0, 'flu')
+    flu = deserialize_message(out.fill([0] * 4, [0.0] * 4, tau, 2.0, 8.0, 'flu')[2], Wrench)
     assert (flu.force.x, flu.force.y, flu.torque.z) == (0.5, 1.0, -1.0)
     # wrench_achieved read back as a command is tau again.
     assert ros_messages.wrench_to_tau(flu, 2.0, 8.0, 'flu') == tuple(tau)

@@ -18,19 +18,16 @@ messages' field names, which is all those functions read):
 - the watchdog is off (as in a lock-step replay without ``--rate``).
 
 ``OfflineClient`` puts that mapping behind the lock-step client's interface, for
-``replay_bag --offline``: its answers are the messages the node would publish, built by the
-node's own message functions (``node.messages.OutputMessages``, ``float_array_message``),
-serialised to CDR with zeroed alignment padding as the node's DDS publishers write it
-(``rclpy.serialization.serialize_message`` leaves the padding uninitialised, so the messages are
-carried over field by field into the typestore's serialiser), so an offline output bag is the
-lock-step one byte for byte on one machine (a test compares them). It exercises neither the node
-process nor DDS, and replay_bag says so in its output.
+``replay_bag --offline``: its answers are the CDR bytes the node publishes, built by the
+node's own encoders (``node.messages.OutputMessages``, ``thruster_array_cdr``), so an
+offline output bag is the lock-step one byte for byte on one machine (a test compares
+them). It exercises neither the node process nor DDS, and replay_bag says so in its output.
 """
 
 import time
 
 from . import bagio
-from .bagio import FLOAT64_ARRAY, INT16_ARRAY, WRENCH
+from .bagio import FLOAT64_ARRAY, WRENCH
 from .lockstep import Answer, Outcome, ReplayFailure
 
 
@@ -121,7 +118,7 @@ class OfflineClient:
     node_wrench_reliable = True
 
     def __init__(self, topics, tuning_topics, params_file=None):
-        from ..node.messages import float_array_message, OutputMessages, thruster_layout
+        from ..node.messages import OutputMessages, thruster_array_cdr
         self.topics = dict(topics)
         self.node = OfflineNode(params_file)
         self.n = self.node.n
@@ -131,16 +128,14 @@ class OfflineClient:
                             'fault_bounds')}
         # replay_bag subscribes the tuning topics, so the node publishes them when asked to.
         self.tuning = dict(tuning_topics) if settings.publish_tuning else {}
-        self._serialize = _serialize
-        self._layout = thruster_layout(self.n)
-        self._array = float_array_message
+        self._array = thruster_array_cdr
         self._out = OutputMessages(self.n)
         self.in_force = tuple(self.node.allocator.fault_bounds.tolist())
         self.initial_in_force = self.in_force
         self.in_force_raw = self._in_force_raw()
 
     def _in_force_raw(self):
-        return self._serialize(self._array(self.node.allocator.fault_bounds, self._layout))
+        return self._array(self.node.allocator.fault_bounds.tolist())
 
     def wait_ready(self):
         """Nothing to wait for: the mapping is in process."""
@@ -172,29 +167,29 @@ class OfflineClient:
 
     def send_wrench(self, raw, msg, label='a wrench'):
         """Allocate as the node's _on_wrench does; return the Answer it would give."""
-        import math
+        from ..node.messages import output_problem
         result = self.node.wrench(msg)
         if result is None:
             return Answer(Outcome.REJECTED, [], [])
         s = self.node.settings
         setpoints, u = list(result.setpoints_list), list(result.u_list)
-        if (len(setpoints) != self.n or not all(map(math.isfinite, u))
-                or any(abs(v) > s.full_scale for v in setpoints)):
+        achieved = result.tau_achieved.tolist() if self.tuning else None
+        problem = output_problem(setpoints, u, self.n, s.full_scale, achieved)
+        if problem is not None:
             # The node logs an internal error and publishes nothing: a lock-step replay
             # would wait for setpoints in vain.
-            raise ReplayFailure(f'the allocator returned setpoints {setpoints}, u {u} for '
-                                f'{label}: the node publishes nothing')
+            raise ReplayFailure(f'the allocator returned {problem} for {label}: the node '
+                                'publishes nothing')
         setpoints = s.to_output(setpoints)
         now = time.monotonic()
         if self.tuning:
-            sp, dm, ac = self._out.fill(setpoints, u, result.tau_achieved.tolist(),
-                                        s.force_scale, s.torque_scale, s.body_frame)
-            messages = [(self.topics['setpoints'], self._serialize(sp), now)]
-            messages += [(topic, self._serialize(ac if msgtype == WRENCH else dm), now)
+            sp, dm, ac = self._out.fill(setpoints, u, achieved, s.force_scale, s.torque_scale,
+                                        s.body_frame)
+            messages = [(self.topics['setpoints'], sp, now)]
+            messages += [(topic, ac if msgtype == WRENCH else dm, now)
                          for topic, msgtype in self.tuning.items()]
         else:
-            sp = self._out.fill(setpoints)[0]
-            messages = [(self.topics['setpoints'], self._serialize(sp), now)]
+            messages = [(self.topics['setpoints'], self._out.fill(setpoints)[0], now)]
         return Answer(Outcome.ANSWERED, [], messages)
 
     def send_fault(self, raw, msg, label='a fault message'):
@@ -213,22 +208,3 @@ class OfflineClient:
 
     def close(self):
         """Nothing to release."""
-
-
-def _serialize(msg):
-    """Return the CDR bytes of an rclpy Int16/Float64MultiArray or Wrench, padding zeroed."""
-    import numpy as np
-    types = bagio.TYPESTORE.types
-    if hasattr(msg, 'force'):
-        vector3 = types['geometry_msgs/msg/Vector3']
-        return bagio.serialize(types[WRENCH](
-            force=vector3(x=msg.force.x, y=msg.force.y, z=msg.force.z),
-            torque=vector3(x=msg.torque.x, y=msg.torque.y, z=msg.torque.z)), WRENCH)
-    msgtype = FLOAT64_ARRAY if type(msg).__name__ == 'Float64MultiArray' else INT16_ARRAY
-    dim = types['std_msgs/msg/MultiArrayDimension']
-    layout = types['std_msgs/msg/MultiArrayLayout'](
-        dim=[dim(label=d.label, size=d.size, stride=d.stride) for d in msg.layout.dim],
-        data_offset=msg.layout.data_offset)
-    dtype = np.float64 if msgtype == FLOAT64_ARRAY else np.int16
-    return bagio.serialize(types[msgtype](layout=layout, data=np.asarray(msg.data, dtype=dtype)),
-                           msgtype)

@@ -8,7 +8,6 @@ a fault message takes effect exactly between two wrench messages.
 """
 
 import gc
-import math
 import sys
 import time
 
@@ -67,6 +66,7 @@ class HybridAllocatorNode(Node):
         self._allocator = None
         self._settings = None
         self._awaiting = None
+        self._listener_cache = None
         try:
             self._declare_parameters()
         except InvalidParameterTypeException as exc:
@@ -150,7 +150,6 @@ class HybridAllocatorNode(Node):
         self._stats.record_build(time.perf_counter() - start)
         self._allocator, self._settings = allocator, settings
         n = self._n = allocator.n
-        self._layout = ros_messages.thruster_layout(n)
         self._out = ros_messages.OutputMessages(n)
 
     def _ready(self):
@@ -314,6 +313,8 @@ class HybridAllocatorNode(Node):
         timers wait for the end of the batch (at most DRAIN_MAX more wrenches), as they wait
         for a callback, so a parameter change still falls between two wrenches.
         """
+        # A new wake-up: the subscriber counts are asked again (see _listeners).
+        self._listener_cache = None
         if self._takers is None or self._allocator is None:
             self._on_wrench(msg)
             return
@@ -378,37 +379,56 @@ class HybridAllocatorNode(Node):
             self.get_logger().error(f'allocation failed for {msg!r}: {exc!r}',
                                     throttle_duration_sec=WARN_THROTTLE)
             return
-        fs = settings.full_scale
-        if (len(setpoints) != self._n or not all(map(math.isfinite, u))
-                or any(v > fs or v < -fs for v in setpoints)):
+        # Tuning outputs and forces only while someone listens: encoding and publishing them
+        # costs about as much as the allocation itself.
+        listeners = self._listeners()
+        tuning = settings.publish_tuning and listeners[0]
+        achieved = result.tau_achieved.tolist() if tuning else None
+        problem = ros_messages.output_problem(setpoints, u, self._n, settings.full_scale,
+                                              achieved)
+        if problem is not None:
             self._stats.internal_errors += 1
             self.get_logger().error(
-                f'allocator returned setpoints {setpoints!r}, u {u!r} for tau={tau!r}: '
-                'not published', throttle_duration_sec=WARN_THROTTLE)
+                f'allocator returned {problem} for tau={tau!r}: not published',
+                throttle_duration_sec=WARN_THROTTLE)
             return
-        # Tuning outputs and forces only while someone listens: serialising them costs as
-        # much as the allocation itself.
-        tuning = settings.publish_tuning and (
-            self._demands_pub.get_subscription_count() > 0
-            or self._achieved_pub.get_subscription_count() > 0)
         if settings.output_index is not None:
             setpoints = settings.to_output(setpoints)
         if tuning:
-            sp_msg, u_msg, tau_msg = self._out.fill(
-                setpoints, u, result.tau_achieved.tolist(), settings.force_scale,
-                settings.torque_scale, settings.body_frame)
+            sp_raw, u_raw, tau_raw = self._out.fill(
+                setpoints, u, achieved, settings.force_scale, settings.torque_scale,
+                settings.body_frame)
         else:
-            sp_msg = self._out.fill(setpoints)[0]
-        self._setpoints_pub.publish(sp_msg)
-        if self._forces_pub.get_subscription_count() > 0:
+            sp_raw = self._out.fill(setpoints)[0]
+        self._setpoints_pub.publish(sp_raw)
+        if listeners[1]:
             self._forces_pub.publish(self._out.fill_forces(
                 settings.to_output(settings.forces(u))))
         if self._watchdog.fed():
             self.get_logger().info('wrench_cmd resumed')
         self._stats.record(result, settings.max_iterations)
         if tuning:
-            self._demands_pub.publish(u_msg)
-            self._achieved_pub.publish(tau_msg)
+            self._demands_pub.publish(u_raw)
+            self._achieved_pub.publish(tau_raw)
+
+    def _listeners(self):
+        """Return (a tuning topic has a subscriber, thruster_forces has one), cached.
+
+        Asked of DDS (about 1 us per publisher) at the first wrench of every executor
+        wake-up and kept for the wrenches _on_wrench_queued drains behind it: a subscriber
+        that has matched receives from the next wake-up on, at most DRAIN_MAX wrenches
+        later, at once when wrenches come one per wake-up (any live rate). A lock-step
+        replay's first wrench comes after its subscriptions matched (its parameter request is
+        answered in between, in an earlier wake-up), so it gets the tuning messages from the
+        first wrench on.
+        """
+        cached = self._listener_cache
+        if cached is None:
+            cached = self._listener_cache = (
+                self._demands_pub.get_subscription_count() > 0
+                or self._achieved_pub.get_subscription_count() > 0,
+                self._forces_pub.get_subscription_count() > 0)
+        return cached
 
     def _on_faults(self, msg):
         if self._allocator is None:
@@ -444,7 +464,7 @@ class HybridAllocatorNode(Node):
 
     def _publish_in_force(self):
         self._in_force_pub.publish(
-            ros_messages.float_array_message(self._allocator.fault_bounds, self._layout))
+            ros_messages.thruster_array_cdr(self._allocator.fault_bounds.tolist()))
 
     def _watchdog_retime(self, timeout):
         self._watchdog.set_timeout(timeout)
@@ -466,11 +486,11 @@ class HybridAllocatorNode(Node):
         # Once per time-out, not repeatedly: the output stays "exactly one message per input"
         # apart from this one stop command, which a reliable publisher delivers.
         zeros = [0] * self._n
-        self._setpoints_pub.publish(ros_messages.setpoints_message(zeros, self._layout))
-        self._forces_pub.publish(ros_messages.float_array_message(zeros, self._layout))
+        self._setpoints_pub.publish(ros_messages.setpoints_cdr(zeros))
+        self._forces_pub.publish(ros_messages.thruster_array_cdr(zeros))
         if self._settings.publish_tuning:
-            self._demands_pub.publish(ros_messages.float_array_message(zeros, self._layout))
-            self._achieved_pub.publish(Wrench())
+            self._demands_pub.publish(ros_messages.thruster_array_cdr(zeros))
+            self._achieved_pub.publish(ros_messages.wrench_cdr())
         self._allocator.reset()
         self.get_logger().warning(
             f'no wrench_cmd for {silent:.3g} s (input_timeout {self._watchdog.timeout:g} s): '

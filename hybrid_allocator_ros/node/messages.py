@@ -5,7 +5,9 @@ documentation agree on them (msg_conventions.md describes each).
 """
 
 from array import array
+import functools
 import math
+import struct
 
 from geometry_msgs.msg import Wrench
 import numpy as np
@@ -105,12 +107,36 @@ def tau_to_wrench(tau, force_scale=1.0, torque_scale=1.0, body_frame=FRD):
 
     The inverse of :func:`wrench_to_tau` for the same scales and ``body_frame``.
     """
-    sign = -1.0 if _flips(body_frame) else 1.0
     msg = Wrench()
-    msg.force.x = float(tau[0]) * force_scale
-    msg.force.y = sign * float(tau[1]) * force_scale
-    msg.torque.z = sign * float(tau[2]) * torque_scale
+    msg.force.x, msg.force.y, msg.torque.z = wrench_components(
+        tau, force_scale, torque_scale, body_frame)
     return msg
+
+
+def wrench_components(tau, force_scale=1.0, torque_scale=1.0, body_frame=FRD):
+    """Return (force.x, force.y, torque.z) of a normalised tau in wrench_cmd's units and axes.
+
+    The one home of the inverse mapping: :func:`tau_to_wrench` and the node's wrench_achieved
+    (:class:`OutputMessages`) both write these.
+    """
+    sign = -1.0 if _flips(body_frame) else 1.0
+    return (float(tau[0]) * force_scale, sign * float(tau[1]) * force_scale,
+            sign * float(tau[2]) * torque_scale)
+
+
+def output_problem(setpoints, u, n, full_scale, achieved=None):
+    """Return why an allocation's outputs must not be published (None when they may).
+
+    The node publishes no NaN, no infinity and no setpoint beyond full scale: such a result
+    is the core's internal error. ``achieved`` (tau_achieved as a list) is checked when given
+    (it is computed only for wrench_achieved).
+    """
+    if (len(setpoints) != n or not all(map(math.isfinite, u))
+            or any(v > full_scale or v < -full_scale for v in setpoints)):
+        return f'setpoints {setpoints!r}, u {u!r}'
+    if achieved is not None and not all(map(math.isfinite, achieved)):
+        return f'tau_achieved {achieved!r}'
+    return None
 
 
 def parse_fault_bounds(msg, n):
@@ -142,40 +168,110 @@ def float_array_message(values, layout):
     return Float64MultiArray(layout=layout, data=array('d', [float(v) for v in values]))
 
 
-class OutputMessages:
-    """The node's per-wrench output messages, built once and refilled for every wrench.
+# Pre-serialised CDR -------------------------------------------------------------------
+#
+# rclpy's Publisher.publish takes bytes (rcl_publish_serialized_message): a few microseconds,
+# where a typed message costs its Python-to-C conversion and serialisation (about 15 us for
+# each of these). The layouts below are what rmw_fastrtps writes on the wire: a little-endian
+# plain CDR (XCDR1) encapsulation header, then each field aligned to its own size relative to
+# the end of the header, alignment padding zeroed, nothing after the last element (checked
+# byte for byte against rclpy's serialiser, the typestore's and the wire in
+# test/test_node_cdr.py).
 
-    Building a message runs every field's Python setter (tens of microseconds for these);
-    refilling an ``array`` field is one type check. rclpy serialises on ``publish``, so
-    reusing the object is safe.
+#: Encapsulation header of a little-endian plain CDR payload (CDR_LE, options 0).
+CDR_LE = b'\x00\x01\x00\x00'
+
+_WRENCH_CDR = struct.Struct('<6d')
+
+
+def thruster_dims(n):
+    """Return the (label, size, stride) dims of an n-thruster array's layout (thruster_layout)."""
+    return ((THRUSTER_DIM_LABEL, n, n),)
+
+
+@functools.lru_cache(maxsize=256)
+def _multiarray_head(dims, data_offset, count, align):
+    """Return the CDR of a MultiArray up to its first element (header, layout, length, padding).
+
+    ``dims``: tuple of (label, size, stride); ``align``: the element size (no padding before
+    an empty sequence, as on the wire). Cached: the node's layouts never change, so each is
+    built once.
+    """
+    body = bytearray(struct.pack('<I', len(dims)))
+    for label, size, stride in dims:
+        text = label.encode() + b'\x00'
+        body += struct.pack('<I', len(text)) + text
+        body += bytes(-len(body) % 4)
+        body += struct.pack('<II', size, stride)
+    body += struct.pack('<II', data_offset, count)
+    if count:
+        body += bytes(-len(body) % align)
+    return CDR_LE + bytes(body)
+
+
+@functools.lru_cache(maxsize=64)
+def _elements(code, count):
+    return struct.Struct(f'<{count}{code}')
+
+
+def int16_multiarray_cdr(data, dims=(), data_offset=0):
+    """Return the CDR bytes of a std_msgs/Int16MultiArray (struct.error outside int16).
+
+    ``dims``: tuple of (label, size, stride), the layout's dimensions.
+    """
+    count = len(data)
+    return _multiarray_head(dims, data_offset, count, 2) + _elements('h', count).pack(*data)
+
+
+def float64_multiarray_cdr(data, dims=(), data_offset=0):
+    """Return the CDR bytes of a std_msgs/Float64MultiArray.
+
+    ``dims``: tuple of (label, size, stride), the layout's dimensions.
+    """
+    count = len(data)
+    return _multiarray_head(dims, data_offset, count, 8) + _elements('d', count).pack(*data)
+
+
+def wrench_cdr(fx=0.0, fy=0.0, fz=0.0, tx=0.0, ty=0.0, tz=0.0):
+    """Return the CDR bytes of a geometry_msgs/Wrench (force x y z, torque x y z)."""
+    return CDR_LE + _WRENCH_CDR.pack(fx, fy, fz, tx, ty, tz)
+
+
+def setpoints_cdr(setpoints):
+    """Return the CDR bytes of the thruster_setpoints message of integer ``setpoints``."""
+    return int16_multiarray_cdr([int(v) for v in setpoints], thruster_dims(len(setpoints)))
+
+
+def thruster_array_cdr(values):
+    """Return the CDR bytes of a per-thruster Float64MultiArray (demands, forces, faults)."""
+    return float64_multiarray_cdr([float(v) for v in values], thruster_dims(len(values)))
+
+
+class OutputMessages:
+    """The node's per-wrench output messages as CDR bytes, ready for ``Publisher.publish``.
+
+    Every value goes in as a Python number of the message's type (the core's plain lists);
+    the layouts are the n-thruster ones (thruster_layout).
     """
 
     def __init__(self, n):
-        """Build the messages for ``n`` thrusters."""
-        layout = thruster_layout(n)
-        self.setpoints = Int16MultiArray(layout=layout)
-        self.demands = Float64MultiArray(layout=layout)
-        self.forces = Float64MultiArray(layout=layout)
-        self.achieved = Wrench()
+        """Prepare the encoders for ``n`` thrusters."""
+        self.n = n
+        self.dims = thruster_dims(n)
 
     def fill_forces(self, forces):
-        """Refill thruster_forces from a list of Python floats [N]; return the message."""
-        self.forces.data = array('d', forces)
-        return self.forces
+        """Return thruster_forces of a list of Python floats [N]."""
+        return float64_multiarray_cdr(forces, self.dims)
 
     def fill(self, setpoints, u=None, tau=None, force_scale=1.0, torque_scale=1.0,
              body_frame=FRD):
-        """Refill from lists of Python numbers; return the three messages.
+        """Return (setpoints, demands, achieved) CDR bytes; the last two None without ``u``.
 
-        ``tau`` (normalised, the paper's axes) goes into the Wrench as :func:`tau_to_wrench`
-        writes it.
+        ``setpoints``: ints; ``u``: floats; ``tau`` (normalised, the paper's axes) goes into the
+        Wrench as :func:`tau_to_wrench` writes it (:func:`wrench_components`).
         """
-        self.setpoints.data = array('h', setpoints)
-        if u is not None:
-            self.demands.data = array('d', u)
-            sign = -1.0 if _flips(body_frame) else 1.0
-            a = self.achieved
-            a.force.x = tau[0] * force_scale
-            a.force.y = sign * tau[1] * force_scale
-            a.torque.z = sign * tau[2] * torque_scale
-        return self.setpoints, self.demands, self.achieved
+        sp = int16_multiarray_cdr(setpoints, self.dims)
+        if u is None:
+            return sp, None, None
+        fx, fy, tz = wrench_components(tau, force_scale, torque_scale, body_frame)
+        return sp, float64_multiarray_cdr(u, self.dims), wrench_cdr(fx, fy, 0.0, 0.0, 0.0, tz)
