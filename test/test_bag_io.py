@@ -344,3 +344,23 @@ def test_pipelined_answers_are_matched_by_count_per_topic():
     client.inbox += [('/thruster_faults_in_force', b'f', 0.0)]
     with pytest.raises(lockstep.ReplayFailure, match='no wrench causes one'):
         client._route()
+
+
+def test_decode_wrench_reads_what_the_typestore_reads():
+    """The direct unpacking agrees with the typestore's decoder; anything else goes to it."""
+    values = [0.0, -0.0, 1.5, -2.25, 1e-310, 1.7976931348623157e308, float('inf'),
+              float('-inf'), float('nan'), 0.1]
+    for k in range(len(values)):
+        f = (values * 2)[k:k + 6]
+        vector3 = bagio.TYPESTORE.types['geometry_msgs/msg/Vector3']
+        msg = bagio.TYPESTORE.types[WRENCH](force=vector3(*f[:3]), torque=vector3(*f[3:]))
+        for little_endian in (True, False):
+            raw = bytes(bagio.TYPESTORE.serialize_cdr(msg, WRENCH, little_endian=little_endian))
+            ours = bagio.decode_wrench(raw)
+            theirs = bagio.TYPESTORE.deserialize_cdr(raw, WRENCH)
+            assert np.array_equal(bagio.wrench_fields(ours), bagio.wrench_fields(theirs),
+                                  equal_nan=True)
+            # Little-endian (what rosbag2 records) takes the direct path, the rest the decoder.
+            assert isinstance(ours, bagio.WrenchFields) == little_endian
+    with pytest.raises(bagio.BagError, match='at t=7'):
+        bagio.decode_wrench(b'\x00\x01\x00\x00' + bytes(20), lambda: 'at t=7')

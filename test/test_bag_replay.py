@@ -557,7 +557,7 @@ def test_stopped_node_is_detected_at_once_and_leaves_no_output(tmp_path, capsys,
     send = lockstep.LockstepClient.pipeline_send
 
     def pipeline_send(self, raw, label):
-        if label.startswith('wrench #150 '):
+        if str(label).startswith('wrench #150 '):
             os.kill(nodes[0].proc.pid, signal.SIGSTOP)
         return send(self, raw, label)
     monkeypatch.setattr(lockstep.LockstepClient, 'pipeline_send', pipeline_send)

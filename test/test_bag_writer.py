@@ -229,3 +229,58 @@ def test_existing_output_and_missing_parent_are_refused(tmp_path):
     with pytest.raises(BagError, match='does not exist'):
         AtomicBagWriter(tmp_path / 'nowhere' / 'out')
     assert struct.calcsize('<BQQQI') == 29   # the footer layout write_mcap_crcs patches
+
+
+def _mixed_messages(count):
+    """Yield (timestamp, [(topic, raw)]): four topics, unequal sizes, times not monotonic."""
+    setpoints = bytes(range(48))
+    demands = bytes(range(76))
+    for k in range(count):
+        # Every 7th batch goes back in time (a late unsolicited message), every 5th is one
+        # message alone: chunk and bag start / end times must follow rosbags' own updates.
+        stamp = 5_000_000_000 + 10_000_000 * k - (30_000_000 if k % 7 == 3 else 0)
+        batch = [('/wrench_cmd', WRENCH_RAW), ('/thruster_setpoints', setpoints[:44 + k % 5]),
+                 ('/thruster_demands', demands), ('/wrench_achieved', WRENCH_RAW)]
+        yield stamp, batch[:1] if k % 5 == 0 else batch
+
+
+def _write_mixed(path, count, batched):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with AtomicBagWriter(path) as w:
+        for topic, msgtype in (('/wrench_cmd', bagio.WRENCH),
+                               ('/thruster_setpoints', bagio.INT16_ARRAY),
+                               ('/thruster_demands', bagio.FLOAT64_ARRAY),
+                               ('/wrench_achieved', bagio.WRENCH)):
+            w.add_topic(topic, msgtype)
+        if batched:
+            assert w._batches is not None or not bagio._McapBatches.usable(w._writer)
+        for stamp, batch in _mixed_messages(count):
+            if batched:
+                w.write_many(stamp, batch)
+            else:
+                for topic, raw in batch:
+                    w.write(topic, stamp, raw)
+
+
+def test_batched_mcap_writes_are_rosbags_own_bytes(tmp_path):
+    """write_many gives rosbags' file and metadata byte for byte, across chunk boundaries."""
+    # 25,000 batches: about 4.5 MiB, five chunks closed where rosbags closes them.
+    _write_mixed(tmp_path / 'a' / 'out', 25_000, batched=True)
+    _write_mixed(tmp_path / 'b' / 'out', 25_000, batched=False)
+    for name in ('out.mcap', 'metadata.yaml'):
+        assert (tmp_path / 'a' / 'out' / name).read_bytes() == \
+            (tmp_path / 'b' / 'out' / name).read_bytes()
+    from mcap.records import Chunk
+    assert sum(isinstance(r, Chunk) for r in _mcap_records(tmp_path / 'a' / 'out' / 'out.mcap')) \
+        >= 4
+
+
+def test_write_many_falls_back_to_rosbags_when_its_writer_is_not_the_known_one(
+        tmp_path, monkeypatch):
+    """An unknown rosbags writer layout is written through rosbags itself, same bytes."""
+    monkeypatch.setattr(bagio._McapBatches, 'usable', staticmethod(lambda writer: False))
+    _write_mixed(tmp_path / 'a' / 'out', 300, batched=True)
+    monkeypatch.undo()
+    _write_mixed(tmp_path / 'b' / 'out', 300, batched=False)
+    assert (tmp_path / 'a' / 'out' / 'out.mcap').read_bytes() == \
+        (tmp_path / 'b' / 'out' / 'out.mcap').read_bytes()

@@ -19,6 +19,7 @@ import shutil
 import sqlite3
 import struct
 import tempfile
+from typing import NamedTuple
 import zlib
 
 from rosbags.interfaces import (
@@ -110,6 +111,38 @@ def deserialize(raw, msgtype, where=''):
         return TYPESTORE.deserialize_cdr(raw, msgtype)
     except Exception as exc:  # noqa: B902 - the CDR decoder raises struct/index/assertion errors
         raise BagError(f'{where}: message does not decode as {msgtype} ({exc})') from exc
+
+
+class Vector3(NamedTuple):
+    """A geometry_msgs/Vector3 as :func:`decode_wrench` returns it."""
+
+    x: float
+    y: float
+    z: float
+
+
+class WrenchFields(NamedTuple):
+    """A geometry_msgs/Wrench as :func:`decode_wrench` returns it (the message's field names)."""
+
+    force: Vector3
+    torque: Vector3
+
+
+_WRENCH_LE = struct.Struct('<4x6d')
+
+
+def decode_wrench(raw, where=''):
+    """Return a Wrench's fields from its CDR bytes; one that does not decode -> BagError.
+
+    A little-endian plain CDR wrench (52 bytes, what rosbag2 records) is unpacked directly,
+    about 40 times faster than the typestore's decoder; anything else (big-endian, another
+    encapsulation, a damaged message) goes through :func:`deserialize`. ``where`` may be a
+    callable returning the place named in an error (built only then).
+    """
+    if len(raw) == 52 and raw[:4] == b'\x00\x01\x00\x00':
+        fx, fy, fz, tx, ty, tz = _WRENCH_LE.unpack(raw)
+        return WrenchFields(Vector3(fx, fy, fz), Vector3(tx, ty, tz))
+    return deserialize(raw, WRENCH, where() if callable(where) else where)
 
 
 def serialize(msg, msgtype):
@@ -252,6 +285,71 @@ def write_mcap_crcs(path):
 #: What the storage layer raises when the filesystem refuses (full, read-only, quota, EIO).
 _STORAGE_ERRORS = (OSError, sqlite3.Error, WriterError)
 
+#: An mcap Message record's opcode, length, channel id, sequence, log time and publish time.
+_MCAP_MESSAGE = struct.Struct('<BQHIQQ')
+_MCAP_MESSAGE_HEAD = _MCAP_MESSAGE.size - 9
+#: rosbags' McapWriter closes its chunk once the chunk holds more than this many bytes.
+_MCAP_CHUNK_BYTES = 2 ** 20
+
+
+class _McapBatches:
+    """rosbags' ``Writer.write`` and ``McapWriter.write`` for many messages, the same bytes.
+
+    rosbags builds every mcap record field by field in a new BytesIO (about 15 us a message,
+    most of a replay's own time). This packs each Message record with one struct call into
+    rosbags' open chunk and keeps exactly the state rosbags keeps (per-connection counts,
+    start and end times of the bag, the storage and the chunk, the chunk's message index),
+    closing the chunk where rosbags closes it, so the file and metadata.yaml are rosbags'
+    byte for byte (test/test_bag_writer.py writes both ways and compares). Used only for an
+    uncompressed mcap writer whose internals look as expected (``usable``).
+    """
+
+    def __init__(self, writer):
+        self.writer = writer
+        self.storage = writer.storage
+
+    @staticmethod
+    def usable(writer):
+        """Return True if ``writer`` (open) is an uncompressed rosbags mcap writer as known."""
+        from rosbags.rosbag2.enums import CompressionMode
+        from rosbags.rosbag2.storage_mcap import McapWriter
+        storage = writer.storage
+        chunk = getattr(storage, 'chunk', None)
+        return (type(storage) is McapWriter
+                and writer.compression_mode == CompressionMode.NONE
+                and getattr(storage, 'compression', None) == ''
+                and all(hasattr(writer, a) for a in ('counts', 'min_timestamp',
+                                                     'max_timestamp'))
+                and all(hasattr(storage, a) for a in ('message_start_time', 'message_end_time',
+                                                      'channel_stats', 'close_chunk'))
+                and all(hasattr(chunk, a) for a in ('message_start_time', 'message_end_time',
+                                                    'bio', 'msgs')))
+
+    def write(self, timestamp, items):
+        """Write [(connection, data)] at log time ``timestamp``, in order."""
+        writer, storage = self.writer, self.storage
+        writer.min_timestamp = min(timestamp, writer.min_timestamp)
+        writer.max_timestamp = max(timestamp, writer.max_timestamp)
+        storage.message_start_time = min(timestamp, storage.message_start_time)
+        storage.message_end_time = max(timestamp, storage.message_end_time)
+        counts, stats, pack = writer.counts, storage.channel_stats, _MCAP_MESSAGE.pack
+        chunk = storage.chunk
+        for connection, data in items:
+            cid = connection.id
+            counts[cid] += 1
+            stats[cid] += 1
+            if timestamp < chunk.message_start_time:
+                chunk.message_start_time = timestamp
+            if timestamp > chunk.message_end_time:
+                chunk.message_end_time = timestamp
+            bio = chunk.bio
+            chunk.msgs[cid].append((timestamp, bio.tell()))
+            bio.write(pack(0x05, _MCAP_MESSAGE_HEAD + len(data), cid, 0, timestamp, timestamp))
+            bio.write(data)
+            if bio.tell() > _MCAP_CHUNK_BYTES:
+                storage.close_chunk()
+                chunk = storage.chunk
+
 
 class AtomicBagWriter:
     """
@@ -301,6 +399,7 @@ class AtomicBagWriter:
         self._tmpdir = None
         self._lock_fd = None
         self._writer = None
+        self._batches = None
         self._connections = {}
 
     def _partial_prefix(self):
@@ -323,6 +422,8 @@ class AtomicBagWriter:
             self._writer = Writer(self._tmpdir / self.path.name, version=METADATA_VERSION,
                                   storage_plugin=STORAGES[self.storage])
             self._writer.open()
+            if self.storage == 'mcap' and _McapBatches.usable(self._writer):
+                self._batches = _McapBatches(self._writer)
         except _STORAGE_ERRORS as exc:
             self.abort()
             raise self._error(exc, f'create the bag in {self._parent}') from exc
@@ -345,12 +446,28 @@ class AtomicBagWriter:
         except _STORAGE_ERRORS as exc:
             raise self._error(exc, 'write') from exc
 
+    def write_many(self, timestamp, messages):
+        """Write [(topic, raw)] on registered topics at one log time ``timestamp`` (ns), in order.
+
+        The bag is the one ``write`` would make message by message, written faster for mcap.
+        """
+        connections = self._connections
+        try:
+            if self._batches is not None:
+                self._batches.write(int(timestamp),
+                                    [(connections[topic], raw) for topic, raw in messages])
+            else:
+                for topic, raw in messages:
+                    self._writer.write(connections[topic], int(timestamp), raw)
+        except _STORAGE_ERRORS as exc:
+            raise self._error(exc, 'write') from exc
+
     def commit(self):
         """Close the bag (with its CRCs, for mcap) and move it to its final path."""
         staged = self._tmpdir / self.path.name
         try:
             self._writer.close()
-            self._writer = None
+            self._writer = self._batches = None
             if self.storage == 'mcap':
                 for mcap in staged.glob('*.mcap'):
                     write_mcap_crcs(mcap)
@@ -376,7 +493,7 @@ class AtomicBagWriter:
                 self._writer.abort()
             except Exception:  # noqa: B902 - cleanup must not mask the original error
                 pass
-            self._writer = None
+            self._writer = self._batches = None
         self._release()
 
     def __enter__(self):

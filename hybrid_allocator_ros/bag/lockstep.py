@@ -207,6 +207,7 @@ class LockstepClient:
         self.tuning = {}         # topic -> msgtype awaited with every setpoints message
         self.n = None
         self._callbacks = {}
+        self._topic_of = {}      # subscription -> topic
         self._flight = deque()   # labels of the pipelined wrenches awaiting their answers
         self._queues = {}        # awaited topic -> deque of (topic, raw, wall), pipelining
         # The volatile subscriptions first, the latched one last: Fast DDS announces a
@@ -237,11 +238,15 @@ class LockstepClient:
         def callback(raw, topic=topic):
             self.inbox.append((topic, raw, time.monotonic()))
             if topic == self.topics['in_force']:
-                self.in_force = _decode_array(raw, FLOAT64_ARRAY)
-                self.in_force_raw = raw
+                self._note_in_force(raw)
         sub = self.node.create_subscription(_ros_type(msgtype), topic, callback, qos, raw=True)
         self._callbacks[sub] = callback
+        self._topic_of[sub] = topic
         return sub
+
+    def _note_in_force(self, raw):
+        self.in_force = _decode_array(raw, FLOAT64_ARRAY)
+        self.in_force_raw = raw
 
     def _poll(self, timeout):
         """Wait up to ``timeout`` s for messages; take every message available."""
@@ -254,8 +259,14 @@ class LockstepClient:
                 self._fast = None
                 self.receive_api = 'executor'
             else:
-                for sub, raw in taken:
-                    self._callbacks[sub](raw)
+                if taken:
+                    # One arrival time per poll: everything taken had come by then.
+                    now = time.monotonic()
+                    topic_of = self._topic_of
+                    self.inbox.extend([(topic_of[sub], raw, now) for sub, raw in taken])
+                    in_force = [raw for sub, raw in taken if sub is self._in_force_sub]
+                    if in_force:
+                        self._note_in_force(in_force[-1])
                 return
         self._executor.spin_once(timeout_sec=timeout)
 
@@ -481,7 +492,7 @@ class LockstepClient:
         When ``window`` wrenches are in flight it first collects answers (returned like
         ``pipeline_collect``) until half the window is free: one wait then serves many
         answers, where a wait per wrench would cost as much as the node's whole allocation.
-        ``label`` names the wrench in a failure.
+        ``label`` names the wrench in a failure (its str(), built only then).
         """
         done = []
         if not self._flight:

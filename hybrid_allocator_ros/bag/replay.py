@@ -243,12 +243,20 @@ def _node_ros_args(args, tmap):
 
 
 class Pending(NamedTuple):
-    """A wrench on its way through the node: what its answers are recorded and compared with."""
+    """A wrench on its way through the node: what its answers are recorded and compared with.
+
+    Its str() is the label that names it in a message (built only when one is printed).
+    """
 
     index: int
     time_ns: int
     tau: tuple
     raw: bytes
+
+    def __str__(self):
+        """Return the wrench's label: index, log time and tau."""
+        tau = ', '.join(f'{v:.6g}' for v in self.tau)
+        return f'wrench #{self.index} at log time {self.time_ns} (tau {tau})'
 
 
 class Recorder:
@@ -295,15 +303,21 @@ class Recorder:
         """Write the copy of an input ('wrench' or 'faults') under the node's topic name."""
         self.writer.write(self.topics[role], time_ns, raw)
 
-    def caused(self, time_ns, messages):
-        """Write the messages an input caused at its log time; return its setpoints tuples."""
-        messages = sorted(messages, key=lambda m: self.order.get(m[0], len(self.order)))
-        setpoints = []
-        for topic, data, _wall in messages:
-            self.writer.write(topic, time_ns, data)
-            if self.decode and topic == self.topics['setpoints']:
-                setpoints.append(_setpoints(data))
-        return setpoints
+    def caused(self, time_ns, messages, wrench_copy=None):
+        """Write the messages an input caused at its log time; return its setpoints tuples.
+
+        ``wrench_copy``: the raw wrench that caused them, written first (its copy), in the
+        same batch.
+        """
+        order, last = self.order, len(self.order)
+        messages = sorted(messages, key=lambda m: order.get(m[0], last))
+        batch = [(self.topics['wrench'], wrench_copy)] if wrench_copy is not None else []
+        batch += [(topic, data) for topic, data, _wall in messages]
+        self.writer.write_many(time_ns, batch)
+        if not self.decode:
+            return []
+        setpoints = self.topics['setpoints']
+        return [_setpoints(data) for topic, data, _wall in messages if topic == setpoints]
 
     def unsolicited(self, messages, next_ns=None):
         """Write messages that came unasked; return their setpoints tuples."""
@@ -552,26 +566,26 @@ class Replay:
                 target = wall0 + (timestamp - first_ns) * 1e-9 / args.rate
                 self._attach(recorder.unsolicited(
                     client.idle(max(0.0, target - time.monotonic())), timestamp))
-            where = f'{args.input} t={timestamp}'
             if topic == wrench_topic:
                 index += 1
-                msg = bagio.deserialize(raw, WRENCH, where)
+                msg = bagio.decode_wrench(raw, lambda: f'{args.input} t={timestamp}')
                 pending = Pending(index, timestamp, bagio.wrench_tau(msg), raw)
                 accepted = client.accepts_wrench(msg)
                 self.stats['sent'] += 1
                 if self.pipelined and accepted:
-                    done = client.pipeline_send(raw, _label(pending))
+                    done = client.pipeline_send(raw, pending)
                     self._pipelined_done(recorder, in_flight, done)
                     in_flight.append(pending)
                 else:
                     self._pipelined_done(recorder, in_flight, client.pipeline_flush())
                     recorder.copy('wrench', timestamp, raw)
-                    answer = client.send_wrench(raw, msg, _label(pending))
+                    answer = client.send_wrench(raw, msg, str(pending))
                     self._wrench_done(recorder, pending, answer, accepted)
                 progress.update(index + 1 - len(in_flight))
             else:
                 self._pipelined_done(recorder, in_flight, client.pipeline_flush())
-                fault_msg = bagio.deserialize(raw, FLOAT64_ARRAY, where)
+                fault_msg = bagio.deserialize(raw, FLOAT64_ARRAY,
+                                              f'{args.input} t={timestamp}')
                 recorder.copy('faults', timestamp, raw)
                 answer = client.send_fault(raw, fault_msg,
                                            f'the fault message at log time {timestamp}')
@@ -603,8 +617,9 @@ class Replay:
 
     def _wrench_done(self, recorder, pending, answer, accepted, copy=False):
         """Record one wrench's answer (the input copy first, when pipelined) and compare."""
-        if copy:
+        if copy and answer.unsolicited:
             recorder.copy('wrench', pending.time_ns, pending.raw)
+            copy = False
         self._attach(recorder.unsolicited(answer.unsolicited, pending.time_ns))
         self._close_group()
         self.stats['wrenches'] += 1
@@ -613,10 +628,11 @@ class Replay:
         else:
             self.stats['answered'] += 1
             if not accepted:
-                print(f'{PROG}: warning: the node answered {_label(pending)}, which it should '
+                print(f'{PROG}: warning: the node answered {str(pending)}, which it should '
                       'have rejected', file=sys.stderr)
         self.group = Group(pending.index, pending.time_ns, pending.tau,
-                           recorder.caused(pending.time_ns, answer.messages))
+                           recorder.caused(pending.time_ns, answer.messages,
+                                           pending.raw if copy else None))
         recorder.advance(pending.time_ns)
 
     def _attach(self, setpoints):
@@ -701,11 +717,6 @@ class Replay:
             plot_comparison(self.plot_data, self.args.plot, self.args.tolerance)
             print(f'{PROG}: plot written to {self.args.plot}')
         return EXIT_OK if self.comparison.ok else EXIT_REGRESSION
-
-
-def _label(pending):
-    tau = ', '.join(f'{v:.6g}' for v in pending.tau)
-    return f'wrench #{pending.index} at log time {pending.time_ns} (tau {tau})'
 
 
 def _stop_node(node):

@@ -90,14 +90,14 @@ def wrench_to_tau(msg, force_scale=1.0, torque_scale=1.0, body_frame=FRD):
     """
     f, t = msg.force, msg.torque
     fields = (f.x, f.y, f.z, t.x, t.y, t.z)
-    if not all(math.isfinite(v) for v in fields):
+    if not all(map(math.isfinite, fields)):
         raise ValueError(f'non-finite wrench {fields!r}')
     ty, tn = f.y / force_scale, t.z / torque_scale
     if _flips(body_frame):
         # 0.0 - x rather than -x: a zero stays +0.0, so both frames give bit-identical tau.
         ty, tn = 0.0 - ty, 0.0 - tn
     tau = (f.x / force_scale, ty, tn)
-    if not all(math.isfinite(v) for v in tau):
+    if not all(map(math.isfinite, tau)):
         raise ValueError(f'wrench {fields!r} overflows after normalisation')
     return tau
 
