@@ -236,9 +236,11 @@ def _node_ros_args(args, tmap):
     # a pipelined window must not overrun its keep-last queue.
     wrench = tmap.node_topic(WRENCH_TOPIC)
     ros_args += ['-p', f'qos_overrides.{wrench}.subscription.reliability:=reliable',
-                 '-p', f'qos_overrides.{wrench}.subscription.history:=keep_all',
-                 '-p', f'qos_overrides.{tmap.node_topic(SETPOINTS_TOPIC)}.publisher.'
-                 'history:=keep_all']
+                 '-p', f'qos_overrides.{wrench}.subscription.history:=keep_all']
+    # Every awaited output keep-all too: a drained burst of answers is published faster than
+    # an asynchronous writer sends, and a keep-last history would drop the unsent ones.
+    for topic in (SETPOINTS_TOPIC,) + tuple(TUNING_TOPICS):
+        ros_args += ['-p', f'qos_overrides.{tmap.node_topic(topic)}.publisher.history:=keep_all']
     return ros_args
 
 

@@ -106,12 +106,15 @@ class HybridAllocatorNode(Node):
         self._forces_pub = self.create_publisher(
             Float64MultiArray, ros_messages.FORCES_TOPIC, ros_messages.OUTPUT_QOS,
             event_callbacks=quiet)
+        # The tuning topics take QoS overrides as the setpoints do: a burst of drained
+        # wrenches publishes faster than Fast DDS's asynchronous thread sends, and a keep-last
+        # history drops what it has not sent yet (replay_bag makes them keep-all).
         self._demands_pub = self.create_publisher(
             Float64MultiArray, ros_messages.DEMANDS_TOPIC, ros_messages.OUTPUT_QOS,
-            event_callbacks=quiet)
+            event_callbacks=quiet, qos_overriding_options=qos_options)
         self._achieved_pub = self.create_publisher(
             Wrench, ros_messages.ACHIEVED_TOPIC, ros_messages.OUTPUT_QOS,
-            event_callbacks=quiet)
+            event_callbacks=quiet, qos_overriding_options=qos_options)
         self._in_force_pub = self.create_publisher(
             Float64MultiArray, ros_messages.FAULTS_IN_FORCE_TOPIC, ros_messages.LATCHED_QOS,
             event_callbacks=quiet)
