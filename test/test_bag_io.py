@@ -7,6 +7,7 @@ from hybrid_allocator_ros.bag import bagio, compare, offline, scenarios
 from hybrid_allocator_ros.bag.bagio import FLOAT64_ARRAY, INT16_ARRAY, WRENCH
 from hybrid_allocator_ros.bag.reader import open_input_bag
 from hybrid_allocator_ros.bag.topics import TopicMap
+from hybrid_allocator_ros.node.messages import WrenchFields
 import numpy as np
 import pytest
 import yaml
@@ -361,6 +362,6 @@ def test_decode_wrench_reads_what_the_typestore_reads():
             assert np.array_equal(bagio.wrench_fields(ours), bagio.wrench_fields(theirs),
                                   equal_nan=True)
             # Little-endian (what rosbag2 records) takes the direct path, the rest the decoder.
-            assert isinstance(ours, bagio.WrenchFields) == little_endian
+            assert isinstance(ours, WrenchFields) == little_endian
     with pytest.raises(bagio.BagError, match='at t=7'):
         bagio.decode_wrench(b'\x00\x01\x00\x00' + bytes(20), lambda: 'at t=7')

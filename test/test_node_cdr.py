@@ -209,3 +209,25 @@ def test_a_typed_publish_puts_these_bytes_on_the_wire():
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_wrench_from_cdr_reads_what_rclpy_reads():
+    """Wrench bytes: unpacked directly when little-endian plain CDR, else rclpy decodes them."""
+    for start in range(len(FLOATS)):
+        f = (FLOATS * 2)[start:start + 6]
+        typed = Wrench()
+        (typed.force.x, typed.force.y, typed.force.z,
+         typed.torque.x, typed.torque.y, typed.torque.z) = f
+        ours = rm.wrench_from_cdr(serialize_message(typed))
+        assert isinstance(ours, rm.WrenchFields)
+        assert (tuple(ours.force), tuple(ours.torque)) == (
+            (typed.force.x, typed.force.y, typed.force.z),
+            (typed.torque.x, typed.torque.y, typed.torque.z))
+        vector3 = bagio.TYPESTORE.types['geometry_msgs/msg/Vector3']
+        big = bytes(bagio.TYPESTORE.serialize_cdr(bagio.TYPESTORE.types[bagio.WRENCH](
+            force=vector3(*f[:3]), torque=vector3(*f[3:])), bagio.WRENCH, little_endian=False))
+        assert rm.unpack_wrench_cdr(big) is None
+        assert rm.wrench_from_cdr(big) == typed
+    assert rm.unpack_wrench_cdr(rm.CDR_LE + bytes(40)) is None
+    with pytest.raises(Exception):  # noqa: B017 - rclpy's decoder raises its own error types
+        rm.wrench_from_cdr(rm.CDR_LE + bytes(20))

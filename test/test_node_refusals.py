@@ -119,3 +119,21 @@ def test_core_accepts_the_default_paper_x():
         assert node._settings_bounds().tolist() == [1.0] * 4
         assert node._allocator.allocate((0.5, 0.0, 0.0)).setpoints.tolist() == \
             HybridAllocator().allocate((0.5, 0.0, 0.0)).setpoints.tolist()
+
+
+def test_wrench_bytes_that_do_not_decode_are_refused_and_the_node_goes_on():
+    """The wrench subscription is raw: undecodable bytes count as rejected, never raise."""
+    from geometry_msgs.msg import Wrench
+    from hybrid_allocator_ros.node import messages as ros_messages
+    from rclpy.serialization import serialize_message
+    with node_with([], 'refusals_raw') as node:
+        published = []
+        node._setpoints_pub.publish = published.append
+        node._on_wrench_queued(ros_messages.CDR_LE + bytes(20), {})   # truncated
+        assert node._stats.rejected_wrench == 1 and published == []
+        w = Wrench()
+        w.force.x = 0.5
+        node._on_wrench_queued(serialize_message(w), {})
+        assert node._stats.rejected_wrench == 1 and len(published) == 1
+        assert published[0] == ros_messages.setpoints_cdr(
+            node._allocator.allocate((0.5, 0.0, 0.0)).setpoints_list)

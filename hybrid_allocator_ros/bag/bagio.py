@@ -19,13 +19,14 @@ import shutil
 import sqlite3
 import struct
 import tempfile
-from typing import NamedTuple
 import zlib
 
 from rosbags.interfaces import (
     Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime)
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import get_typestore, Stores
+
+from ..node.messages import unpack_wrench_cdr
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -113,35 +114,17 @@ def deserialize(raw, msgtype, where=''):
         raise BagError(f'{where}: message does not decode as {msgtype} ({exc})') from exc
 
 
-class Vector3(NamedTuple):
-    """A geometry_msgs/Vector3 as :func:`decode_wrench` returns it."""
-
-    x: float
-    y: float
-    z: float
-
-
-class WrenchFields(NamedTuple):
-    """A geometry_msgs/Wrench as :func:`decode_wrench` returns it (the message's field names)."""
-
-    force: Vector3
-    torque: Vector3
-
-
-_WRENCH_LE = struct.Struct('<4x6d')
-
-
 def decode_wrench(raw, where=''):
     """Return a Wrench's fields from its CDR bytes; one that does not decode -> BagError.
 
-    A little-endian plain CDR wrench (52 bytes, what rosbag2 records) is unpacked directly,
-    about 40 times faster than the typestore's decoder; anything else (big-endian, another
+    A little-endian plain CDR wrench (what rosbag2 records) is unpacked directly
+    (``node.messages.unpack_wrench_cdr``, a WrenchFields), anything else (big-endian, another
     encapsulation, a damaged message) goes through :func:`deserialize`. ``where`` may be a
     callable returning the place named in an error (built only then).
     """
-    if len(raw) == 52 and raw[:4] == b'\x00\x01\x00\x00':
-        fx, fy, fz, tx, ty, tz = _WRENCH_LE.unpack(raw)
-        return WrenchFields(Vector3(fx, fy, fz), Vector3(tx, ty, tz))
+    fields = unpack_wrench_cdr(raw)
+    if fields is not None:
+        return fields
     return deserialize(raw, WRENCH, where() if callable(where) else where)
 
 

@@ -121,9 +121,11 @@ class HybridAllocatorNode(Node):
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, ros_messages.DIAGNOSTICS_TOPIC, ros_messages.OUTPUT_QOS,
             event_callbacks=quiet)
+        # Taken as CDR bytes and unpacked by ros_messages.wrench_from_cdr: a typed take builds
+        # five Python message objects per wrench, more than the allocation costs.
         wrench_sub = self.create_subscription(
             Wrench, ros_messages.WRENCH_TOPIC, self._on_wrench_queued, ros_messages.WRENCH_QOS,
-            qos_overriding_options=qos_options)
+            qos_overriding_options=qos_options, raw=True)
         faults_sub = self.create_subscription(
             Float64MultiArray, ros_messages.FAULTS_TOPIC, self._on_faults,
             ros_messages.FAULTS_SUB_QOS)
@@ -306,7 +308,7 @@ class HybridAllocatorNode(Node):
             self._on_faults(early)
 
     def _on_wrench_queued(self, msg, info):
-        """Allocate ``msg``, then the wrenches queued behind it, in order of reception.
+        """Allocate ``msg`` (CDR bytes), then the wrenches queued behind it, in reception order.
 
         One executor wake-up costs several times the allocation itself (rclpy rebuilds its
         wait set from every entity), so when wrenches queue up (a replay's pipelined window,
@@ -319,7 +321,7 @@ class HybridAllocatorNode(Node):
         # A new wake-up: the subscriber counts are asked again (see _listeners).
         self._listener_cache = None
         if self._takers is None or self._allocator is None:
-            self._on_wrench(msg)
+            self._on_wrench_raw(msg)
             return
         held = self._take(1)
         drained = 0
@@ -327,7 +329,7 @@ class HybridAllocatorNode(Node):
             while held is not None and _received_first(held[1], info):
                 self._on_faults(held[0])
                 held = self._take(1)
-            self._on_wrench(msg)
+            self._on_wrench_raw(msg)
             if drained >= DRAIN_MAX and held is None:
                 break
             taken = self._take(0)
@@ -354,6 +356,18 @@ class HybridAllocatorNode(Node):
             self.get_logger().warning(f'direct take unavailable ({exc!r}): one wrench per '
                                       'executor wake-up from now on')
             return None
+
+    def _on_wrench_raw(self, raw):
+        """Decode a wrench_cmd message's CDR bytes and allocate it (refused if undecodable)."""
+        try:
+            msg = ros_messages.wrench_from_cdr(raw)
+        except Exception as exc:  # noqa: B902 - rclpy's decoder raises assorted errors
+            self._stats.rejected_wrench += 1
+            self.get_logger().warning(
+                f'rejected wrench_cmd ({self._stats.rejected_wrench} so far): {len(raw)} bytes '
+                f'that do not decode as a Wrench ({exc!r})', throttle_duration_sec=WARN_THROTTLE)
+            return
+        self._on_wrench(msg)
 
     def _on_wrench(self, msg):
         # The hot path (up to 1 kHz): plain lists, reused messages, no numpy on tiny arrays.
@@ -520,13 +534,15 @@ def _takers(wrench_sub, faults_sub):
     """Return (take wrench, take fault message) callables, or None without rclpy's take API.
 
     ``Subscription.handle.take_message`` is the call rclpy's own executor makes (not its public
-    API); each callable returns (message, info dict) or None when nothing is queued.
+    API); each callable returns (message, info dict) or None when nothing is queued, the
+    message raw (CDR bytes) where the subscription is raw, as the executor would deliver it.
     """
     handles = (wrench_sub.handle, faults_sub.handle)
     if not all(callable(getattr(h, 'take_message', None)) for h in handles):
         return None
-    (w, wt), (f, ft) = ((h, s.msg_type) for h, s in zip(handles, (wrench_sub, faults_sub)))
-    return (lambda: w.take_message(wt, False)), (lambda: f.take_message(ft, False))
+    (w, wt, wr), (f, ft, fr) = ((h, s.msg_type, s.raw)
+                                for h, s in zip(handles, (wrench_sub, faults_sub)))
+    return (lambda: w.take_message(wt, wr)), (lambda: f.take_message(ft, fr))
 
 
 def _received_first(fault_info, wrench_info):
