@@ -8,7 +8,6 @@ a fault message takes effect exactly between two wrench messages.
 """
 
 import gc
-import math
 import sys
 import time
 
@@ -67,6 +66,7 @@ class HybridAllocatorNode(Node):
         self._allocator = None
         self._settings = None
         self._awaiting = None
+        self._listener_cache = None
         try:
             self._declare_parameters()
         except InvalidParameterTypeException as exc:
@@ -106,21 +106,26 @@ class HybridAllocatorNode(Node):
         self._forces_pub = self.create_publisher(
             Float64MultiArray, ros_messages.FORCES_TOPIC, ros_messages.OUTPUT_QOS,
             event_callbacks=quiet)
+        # The tuning topics take QoS overrides as the setpoints do: a burst of drained
+        # wrenches publishes faster than Fast DDS's asynchronous thread sends, and a keep-last
+        # history drops what it has not sent yet (replay_bag makes them keep-all).
         self._demands_pub = self.create_publisher(
             Float64MultiArray, ros_messages.DEMANDS_TOPIC, ros_messages.OUTPUT_QOS,
-            event_callbacks=quiet)
+            event_callbacks=quiet, qos_overriding_options=qos_options)
         self._achieved_pub = self.create_publisher(
             Wrench, ros_messages.ACHIEVED_TOPIC, ros_messages.OUTPUT_QOS,
-            event_callbacks=quiet)
+            event_callbacks=quiet, qos_overriding_options=qos_options)
         self._in_force_pub = self.create_publisher(
             Float64MultiArray, ros_messages.FAULTS_IN_FORCE_TOPIC, ros_messages.LATCHED_QOS,
             event_callbacks=quiet)
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, ros_messages.DIAGNOSTICS_TOPIC, ros_messages.OUTPUT_QOS,
             event_callbacks=quiet)
+        # Taken as CDR bytes and unpacked by ros_messages.wrench_from_cdr: a typed take builds
+        # five Python message objects per wrench, more than the allocation costs.
         wrench_sub = self.create_subscription(
             Wrench, ros_messages.WRENCH_TOPIC, self._on_wrench_queued, ros_messages.WRENCH_QOS,
-            qos_overriding_options=qos_options)
+            qos_overriding_options=qos_options, raw=True)
         faults_sub = self.create_subscription(
             Float64MultiArray, ros_messages.FAULTS_TOPIC, self._on_faults,
             ros_messages.FAULTS_SUB_QOS)
@@ -150,7 +155,6 @@ class HybridAllocatorNode(Node):
         self._stats.record_build(time.perf_counter() - start)
         self._allocator, self._settings = allocator, settings
         n = self._n = allocator.n
-        self._layout = ros_messages.thruster_layout(n)
         self._out = ros_messages.OutputMessages(n)
 
     def _ready(self):
@@ -304,7 +308,7 @@ class HybridAllocatorNode(Node):
             self._on_faults(early)
 
     def _on_wrench_queued(self, msg, info):
-        """Allocate ``msg``, then the wrenches queued behind it, in order of reception.
+        """Allocate ``msg`` (CDR bytes), then the wrenches queued behind it, in reception order.
 
         One executor wake-up costs several times the allocation itself (rclpy rebuilds its
         wait set from every entity), so when wrenches queue up (a replay's pipelined window,
@@ -314,8 +318,10 @@ class HybridAllocatorNode(Node):
         timers wait for the end of the batch (at most DRAIN_MAX more wrenches), as they wait
         for a callback, so a parameter change still falls between two wrenches.
         """
+        # A new wake-up: the subscriber counts are asked again (see _listeners).
+        self._listener_cache = None
         if self._takers is None or self._allocator is None:
-            self._on_wrench(msg)
+            self._on_wrench_raw(msg)
             return
         held = self._take(1)
         drained = 0
@@ -323,7 +329,7 @@ class HybridAllocatorNode(Node):
             while held is not None and _received_first(held[1], info):
                 self._on_faults(held[0])
                 held = self._take(1)
-            self._on_wrench(msg)
+            self._on_wrench_raw(msg)
             if drained >= DRAIN_MAX and held is None:
                 break
             taken = self._take(0)
@@ -350,6 +356,18 @@ class HybridAllocatorNode(Node):
             self.get_logger().warning(f'direct take unavailable ({exc!r}): one wrench per '
                                       'executor wake-up from now on')
             return None
+
+    def _on_wrench_raw(self, raw):
+        """Decode a wrench_cmd message's CDR bytes and allocate it (refused if undecodable)."""
+        try:
+            msg = ros_messages.wrench_from_cdr(raw)
+        except Exception as exc:  # noqa: B902 - rclpy's decoder raises assorted errors
+            self._stats.rejected_wrench += 1
+            self.get_logger().warning(
+                f'rejected wrench_cmd ({self._stats.rejected_wrench} so far): {len(raw)} bytes '
+                f'that do not decode as a Wrench ({exc!r})', throttle_duration_sec=WARN_THROTTLE)
+            return
+        self._on_wrench(msg)
 
     def _on_wrench(self, msg):
         # The hot path (up to 1 kHz): plain lists, reused messages, no numpy on tiny arrays.
@@ -378,37 +396,56 @@ class HybridAllocatorNode(Node):
             self.get_logger().error(f'allocation failed for {msg!r}: {exc!r}',
                                     throttle_duration_sec=WARN_THROTTLE)
             return
-        fs = settings.full_scale
-        if (len(setpoints) != self._n or not all(map(math.isfinite, u))
-                or any(v > fs or v < -fs for v in setpoints)):
+        # Tuning outputs and forces only while someone listens: encoding and publishing them
+        # costs about as much as the allocation itself.
+        listeners = self._listeners()
+        tuning = settings.publish_tuning and listeners[0]
+        achieved = result.tau_achieved.tolist() if tuning else None
+        problem = ros_messages.output_problem(setpoints, u, self._n, settings.full_scale,
+                                              achieved)
+        if problem is not None:
             self._stats.internal_errors += 1
             self.get_logger().error(
-                f'allocator returned setpoints {setpoints!r}, u {u!r} for tau={tau!r}: '
-                'not published', throttle_duration_sec=WARN_THROTTLE)
+                f'allocator returned {problem} for tau={tau!r}: not published',
+                throttle_duration_sec=WARN_THROTTLE)
             return
-        # Tuning outputs and forces only while someone listens: serialising them costs as
-        # much as the allocation itself.
-        tuning = settings.publish_tuning and (
-            self._demands_pub.get_subscription_count() > 0
-            or self._achieved_pub.get_subscription_count() > 0)
         if settings.output_index is not None:
             setpoints = settings.to_output(setpoints)
         if tuning:
-            sp_msg, u_msg, tau_msg = self._out.fill(
-                setpoints, u, result.tau_achieved.tolist(), settings.force_scale,
-                settings.torque_scale, settings.body_frame)
+            sp_raw, u_raw, tau_raw = self._out.fill(
+                setpoints, u, achieved, settings.force_scale, settings.torque_scale,
+                settings.body_frame)
         else:
-            sp_msg = self._out.fill(setpoints)[0]
-        self._setpoints_pub.publish(sp_msg)
-        if self._forces_pub.get_subscription_count() > 0:
+            sp_raw = self._out.fill(setpoints)[0]
+        self._setpoints_pub.publish(sp_raw)
+        if listeners[1]:
             self._forces_pub.publish(self._out.fill_forces(
                 settings.to_output(settings.forces(u))))
         if self._watchdog.fed():
             self.get_logger().info('wrench_cmd resumed')
         self._stats.record(result, settings.max_iterations)
         if tuning:
-            self._demands_pub.publish(u_msg)
-            self._achieved_pub.publish(tau_msg)
+            self._demands_pub.publish(u_raw)
+            self._achieved_pub.publish(tau_raw)
+
+    def _listeners(self):
+        """Return (a tuning topic has a subscriber, thruster_forces has one), cached.
+
+        Asked of DDS (about 1 us per publisher) at the first wrench of every executor
+        wake-up and kept for the wrenches _on_wrench_queued drains behind it: a subscriber
+        that has matched receives from the next wake-up on, at most DRAIN_MAX wrenches
+        later, at once when wrenches come one per wake-up (any live rate). A lock-step
+        replay's first wrench comes after its subscriptions matched (its parameter request is
+        answered in between, in an earlier wake-up), so it gets the tuning messages from the
+        first wrench on.
+        """
+        cached = self._listener_cache
+        if cached is None:
+            cached = self._listener_cache = (
+                self._demands_pub.get_subscription_count() > 0
+                or self._achieved_pub.get_subscription_count() > 0,
+                self._forces_pub.get_subscription_count() > 0)
+        return cached
 
     def _on_faults(self, msg):
         if self._allocator is None:
@@ -444,7 +481,7 @@ class HybridAllocatorNode(Node):
 
     def _publish_in_force(self):
         self._in_force_pub.publish(
-            ros_messages.float_array_message(self._allocator.fault_bounds, self._layout))
+            ros_messages.thruster_array_cdr(self._allocator.fault_bounds.tolist()))
 
     def _watchdog_retime(self, timeout):
         self._watchdog.set_timeout(timeout)
@@ -466,11 +503,11 @@ class HybridAllocatorNode(Node):
         # Once per time-out, not repeatedly: the output stays "exactly one message per input"
         # apart from this one stop command, which a reliable publisher delivers.
         zeros = [0] * self._n
-        self._setpoints_pub.publish(ros_messages.setpoints_message(zeros, self._layout))
-        self._forces_pub.publish(ros_messages.float_array_message(zeros, self._layout))
+        self._setpoints_pub.publish(ros_messages.setpoints_cdr(zeros))
+        self._forces_pub.publish(ros_messages.thruster_array_cdr(zeros))
         if self._settings.publish_tuning:
-            self._demands_pub.publish(ros_messages.float_array_message(zeros, self._layout))
-            self._achieved_pub.publish(Wrench())
+            self._demands_pub.publish(ros_messages.thruster_array_cdr(zeros))
+            self._achieved_pub.publish(ros_messages.wrench_cdr())
         self._allocator.reset()
         self.get_logger().warning(
             f'no wrench_cmd for {silent:.3g} s (input_timeout {self._watchdog.timeout:g} s): '
@@ -497,13 +534,15 @@ def _takers(wrench_sub, faults_sub):
     """Return (take wrench, take fault message) callables, or None without rclpy's take API.
 
     ``Subscription.handle.take_message`` is the call rclpy's own executor makes (not its public
-    API); each callable returns (message, info dict) or None when nothing is queued.
+    API); each callable returns (message, info dict) or None when nothing is queued, the
+    message raw (CDR bytes) where the subscription is raw, as the executor would deliver it.
     """
     handles = (wrench_sub.handle, faults_sub.handle)
     if not all(callable(getattr(h, 'take_message', None)) for h in handles):
         return None
-    (w, wt), (f, ft) = ((h, s.msg_type) for h, s in zip(handles, (wrench_sub, faults_sub)))
-    return (lambda: w.take_message(wt, False)), (lambda: f.take_message(ft, False))
+    (w, wt, wr), (f, ft, fr) = ((h, s.msg_type, s.raw)
+                                for h, s in zip(handles, (wrench_sub, faults_sub)))
+    return (lambda: w.take_message(wt, wr)), (lambda: f.take_message(ft, fr))
 
 
 def _received_first(fault_info, wrench_info):
