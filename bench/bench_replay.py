@@ -2,7 +2,7 @@
 Benchmark replay_bag: lock-step throughput through the real node, memory on long bags.
 
     python bench/bench_replay.py [--messages 100000] [--small 10000] [--keep DIR]
-                                 [--modes pipelined,plain,offline]
+                                 [--modes pipelined,plain,offline,setpoints-pipelined,...]
 
 In one run, on bags generated into a temporary directory (10 ms apart, a fault message every
 10,000 wrenches):
@@ -12,7 +12,9 @@ In one run, on bags generated into a temporary directory (10 ms apart, a fault m
 2. replay_bag through the real hybrid_allocator node, as a subprocess, in each mode:
    ``plain`` lock-step (``--no-pipeline``: one wrench, then its answers), ``pipelined`` (the
    default: wrenches between barriers in flight together, matched by count) and ``offline``
-   (``--offline``: the core in process, no node, no DDS): wrench messages per second of the
+   (``--offline``: the core in process, no node, no DDS), and ``setpoints-pipelined`` /
+   ``setpoints-plain`` (``--setpoints-only``: the tuning topics neither awaited nor recorded,
+   so the node publishes one message per wrench): wrench messages per second of the
    replay loop, wall time including the node's start, the replay process's peak RSS and the
    node's CPU seconds per wrench, on the long bag and on a bag ten times shorter (memory must
    not grow with bag length). The pipelined and plain outputs are compared byte for byte.
@@ -38,7 +40,9 @@ from hybrid_allocator_ros.bag import bagio, scenarios  # noqa: E402
 from hybrid_allocator_ros.bag.reader import open_input_bag  # noqa: E402
 from hybrid_allocator_ros.process import PrivateDomain, ros_environment  # noqa: E402
 
-MODES = {'plain': ['--no-pipeline'], 'pipelined': [], 'offline': ['--offline']}
+MODES = {'plain': ['--no-pipeline'], 'pipelined': [], 'offline': ['--offline'],
+         'setpoints-plain': ['--no-pipeline', '--setpoints-only'],
+         'setpoints-pipelined': ['--setpoints-only']}
 
 # Peak RSS from VmHWM, which exec resets: ru_maxrss would carry over the high-water mark of the
 # (forked) benchmark process itself, which grows with the bags it generated.
@@ -134,8 +138,10 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--messages', type=int, default=100_000)
     p.add_argument('--small', type=int, default=10_000)
-    p.add_argument('--modes', default='pipelined,plain,offline',
-                   help='comma-separated replay modes (default: pipelined,plain,offline)')
+    p.add_argument('--modes', default='pipelined,plain,offline,setpoints-pipelined,'
+                   'setpoints-plain',
+                   help='comma-separated replay modes (default: all: pipelined, plain, '
+                   'offline and with --setpoints-only setpoints-pipelined, setpoints-plain)')
     p.add_argument('--keep', metavar='DIR', help='generate the bags here and keep them')
     args = p.parse_args()
     modes = [m for m in args.modes.split(',') if m]
@@ -190,15 +196,21 @@ def _run(args, modes, work, domain_id):
                 if mode in rates:
                     print(f'{label}: {mode}/plain lock-step {rates[mode] / rates["plain"]:.1f}x',
                           flush=True)
-        if 'plain' in rates and 'pipelined' in rates:
-            same = all((work / f'plain_{n}' / 'out' / name).read_bytes()
-                       == (work / f'pipelined_{n}' / 'out' / name).read_bytes()
+        if 'setpoints-plain' in rates and 'setpoints-pipelined' in rates:
+            print(f'{label}: setpoints-pipelined/plain lock-step '
+                  f'{rates["setpoints-pipelined"] / rates.get("plain", float("nan")):.1f}x, '
+                  f'/setpoints-plain '
+                  f'{rates["setpoints-pipelined"] / rates["setpoints-plain"]:.1f}x', flush=True)
+        for fast, slow in (('pipelined', 'plain'), ('setpoints-pipelined', 'setpoints-plain')):
+            if fast not in rates or slow not in rates:
+                continue
+            same = all((work / f'{slow}_{n}' / 'out' / name).read_bytes()
+                       == (work / f'{fast}_{n}' / 'out' / name).read_bytes()
                        for name in ('out.mcap', 'metadata.yaml'))
-            print(f'{label}: pipelined output byte-identical to plain lock-step: {same}',
-                  flush=True)
+            print(f'{label}: {fast} output byte-identical to {slow}: {same}', flush=True)
             if not same:
                 from hybrid_allocator_ros.bag.compare import bag_differences
-                a, b = work / f'pipelined_{n}' / 'out', work / f'plain_{n}' / 'out'
+                a, b = work / f'{fast}_{n}' / 'out', work / f'{slow}_{n}' / 'out'
                 print(f'{label}: within the golden promise: {bag_differences(a, b) or "yes"}; '
                       f'exact: {bag_differences(a, b, float_tolerance=0.0)}', flush=True)
     for mode, figures in rss.items():

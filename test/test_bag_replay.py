@@ -11,6 +11,7 @@ import time
 
 from hybrid_allocator_ros.bag import bagio, compare, lockstep, replay, scenarios
 from hybrid_allocator_ros.bag.bagio import FLOAT64_ARRAY, INT16_ARRAY, WRENCH
+from hybrid_allocator_ros.bag.reader import open_input_bag
 from hybrid_allocator_ros.process import find_executable, NodeProcess, ros_environment
 import pytest
 import yaml
@@ -745,3 +746,28 @@ def test_a_fault_state_the_core_refuses_replays_alike_offline_and_lockstep(tmp_p
         reader.close()
     assert [1.0] * 6 in echoes and [0.5] + [1.0] * 5 in echoes
     assert not any(e[0] == 2e-9 for e in echoes)
+
+
+def test_setpoints_only_records_no_tuning_topic_and_is_the_same_in_every_mode(tmp_path, capsys):
+    """--setpoints-only: the node publishes no tuning message, the setpoints are the full run's.
+
+    Pipelined, plain and offline give the same bytes; against the full golden the setpoints
+    agree, and the bag's topics are the golden's minus the two tuning topics, each of the
+    others with the golden's count.
+    """
+    golden = DATA / 'region_sweep' / 'golden'
+    outputs = {}
+    for mode, extra in (('pipelined', []), ('plain', ['--no-pipeline']),
+                        ('offline', ['--offline'])):
+        out = tmp_path / mode / 'out'
+        out.parent.mkdir()
+        code, text = run(golden_args('region_sweep') + extra + [
+            '--setpoints-only', '--output', out, '--compare', golden], capsys)
+        assert code == 0, text
+        outputs[mode] = bag_bytes(out)
+    assert outputs['pipelined'] == outputs['plain'] == outputs['offline']
+    new, full = open_input_bag(tmp_path / 'pipelined' / 'out'), open_input_bag(golden)
+    want = {t: i.count for t, i in full.topics.items()
+            if not t.endswith(('/thruster_demands', '/wrench_achieved'))}
+    assert {t: i.count for t, i in new.topics.items()} == want
+    assert len(want) == len(full.topics) - 2

@@ -137,6 +137,12 @@ def build_parser():
     p.add_argument('--no-pipeline', action='store_true',
                    help='plain lock-step (one wrench at a time) instead of pipelining the '
                    'wrenches between barriers (same output, slower)')
+    p.add_argument('--setpoints-only', action='store_true',
+                   help='record and await thruster_setpoints (and the fault-state echo) only, '
+                   'not the tuning topics thruster_demands and wrench_achieved: the node then '
+                   'publishes one message per wrench instead of three, so the replay is '
+                   'faster. --compare checks setpoints either way; the output bag then has '
+                   'no tuning topics (not a golden for a full replay)')
     return p
 
 
@@ -378,7 +384,10 @@ class Replay:
             'setpoints': self.tmap.node_topic(SETPOINTS_TOPIC),
             'in_force': self.tmap.node_topic(FAULTS_IN_FORCE_TOPIC),
         }
-        self.tuning_topics = {self.tmap.node_topic(t): m for t, m in TUNING_TOPICS.items()}
+        # --setpoints-only: the tuning topics neither subscribed (so the node, which publishes
+        # them only to a subscriber, sends none) nor awaited nor recorded.
+        self.tuning_topics = {} if args.setpoints_only else {
+            self.tmap.node_topic(t): m for t, m in TUNING_TOPICS.items()}
 
     # Checks -----------------------------------------------------------------------------
 

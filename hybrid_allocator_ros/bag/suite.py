@@ -2,7 +2,8 @@
 ``replay_suite``: replay a suite of bags through the allocator node, one verdict for CI.
 
     replay_suite MANIFEST.yaml | DIRECTORY [--jobs N] [--shard K/N] [--offline]
-                 [--junit-xml FILE] [--json FILE] [--plot-dir DIR] [--output-dir DIR]
+                 [--setpoints-only] [--junit-xml FILE] [--json FILE] [--plot-dir DIR]
+                 [--output-dir DIR]
 
 Each case is one ``replay_bag`` subprocess (``replay_bag INPUT --output ... --compare GOLDEN
 --json ...``), so every case gets replay_bag's own checks (counts, stalled node, OS errors) and
@@ -431,6 +432,10 @@ def build_parser():
     p.add_argument('--offline', action='store_true',
                    help="replay_bag --offline: the core and the node's conversions without DDS "
                    '(fast first check; does not exercise the node)')
+    p.add_argument('--setpoints-only', action='store_true',
+                   help='replay_bag --setpoints-only: await and record only the setpoints (and '
+                   'the fault-state echo), not the tuning topics (faster; --compare checks '
+                   'setpoints either way)')
     p.add_argument('--junit-xml', metavar='FILE', help='write a JUnit XML report')
     p.add_argument('--json', metavar='FILE', help='write a JSON report')
     p.add_argument('--plot-dir', metavar='DIR',
@@ -471,6 +476,8 @@ def case_argv(exe, case, stem, args):
         argv += ['--topic-prefix', case.topic_prefix]
     if args.offline:
         argv += ['--offline']
+    if args.setpoints_only:
+        argv += ['--setpoints-only']
     if args.storage:
         argv += ['--storage', args.storage]
     if args.timeout is not None:
