@@ -626,3 +626,32 @@ def test_generated_setpoints_equal_their_plain_form(p):
         us[50:100] = rng.choice([-1.0, 1.0, 0.5, -0.5], (50, n))
         for u in us.tolist():
             assert out.setpoints(u) == codegen.setpoints_plain(u, *out.rule), u
+
+
+@pytest.mark.parametrize('warm', [False, True])
+def test_weak_thrusters_do_not_widen_a_weight_free_certificate(warm):
+    """Regression: tau 1e-9 inside Phi, two thrusters at s = 0.002 (w = 999), W_v = I.
+
+    The pattern (-1, 1, -1, 0, 0) has a stage-1 gradient of 3.7e-11 on thruster 1 (freeing it
+    lowers the residual): its certificate allowed 9e-11, REL times the free pair's condition
+    times sqrt(w_max / w_min) over all thrusters, squared, though the pair's closed form and
+    gradient do not depend on the weights. It certified, 1.5e-3 from the optimum with a
+    residual of 1.5e-5 N, labelled inside.
+    """
+    B = np.array([[117.99287243193743, 23.826295038527302, -170.6498110886948,
+                   89.10616129599072, 3.9034181029999764],
+                  [25.827060274699726, -188.1338870738793, 54.80035338254309,
+                   -47.57779194646181, -57.046134964965574],
+                  [59.963461452533494, -106.91419037603131, -121.23487396647228,
+                   18.407949070715876, -34.21809613038064]])
+    u_min = np.array([-0.6687511024344086, -0.30605096949446264, -0.7780824195634306,
+                      -0.364245614473947, -0.4132897179444356])
+    s = np.array([1.0, 0.002, 0.002, 1.0, 0.02])
+    tau = np.array([-19.928421894681758, -50.075411184484174, -28.65460901818639])
+    lo, hi = bounds(s, u_min, np.ones(5))
+    assert in_phi(tau, B, lo, hi) < 1e-12
+    alloc = HybridAllocator(B=B, fault_bounds=s, u_min=u_min, warm_start=warm)
+    for _ in range(2):
+        r = alloc.allocate(tau)
+        np.testing.assert_allclose(r.u, exact_box(tau, B, lo, hi, s), rtol=0, atol=1e-9)
+        assert r.region == 'fixed_point'

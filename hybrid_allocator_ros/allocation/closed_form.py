@@ -469,14 +469,14 @@ def _ls_table(layout, alive, plain, Q, absQ, masks):
     return out
 
 
-def batch_sets(layout, alive, w, sides, w_ratio, masks, rel_factor):
+def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
 
     ``alive`` the alive thrusters (columns of ``layout``), ``w`` their weights, ``sides`` a
-    sequence of (plain, Q, absQ, kappa_extra): the stage-1 weighting and its magnitude
-    (``IDENTITY`` inside Phi), whether it is the identity, and the factor the conditioning of
-    a set short of R^3 takes from W_v (1 inside Phi); ``w_ratio`` sqrt(w_max / w_min),
-    ``masks`` the free sets (solver._layout), ``rel_factor`` REL.
+    sequence of (plain, Q, absQ, kappa_extra): whether the stage-1 weighting is the identity,
+    the weighting and its magnitude (``IDENTITY`` inside Phi), and the factor the conditioning
+    of a set short of R^3 takes from W_v (1 inside Phi); ``masks`` the free sets
+    (solver._layout), ``rel_factor`` REL.
 
     Returns {plain: (KG, KGa, M, Ma (S, na, 3), ok (S,), rel (S,))}: per set and thruster the
     closed-form row (free) or stage-1 gradient row (saturated) and its magnitude row, the
@@ -488,11 +488,10 @@ def batch_sets(layout, alive, w, sides, w_ratio, masks, rel_factor):
     cols = [layout.cols[i] for i in alive]
     F, short, rank_ok, cond, _ = _set_table(layout, alive, masks)
     wv = np.array(w)
-    # cond_bound of every set: its weights enter through sqrt(w_max / w_min); 1 when empty.
+    # cond_bound of every set: its own weights enter through sqrt(w_max / w_min); 1 when empty.
     wmax = np.where(F, wv, 0.0).max(axis=1)                          # weights are >= 1
     wmin = np.where(F, wv, np.inf).min(axis=1)
     kappa0 = np.where(wmax > 0.0, cond * np.sqrt(wmax / wmin), 1.0)
-    cw = cond * w_ratio
     # Per free set: K, Ka on the free thrusters; G, Ga, M, Ma on the saturated ones. Sets of
     # at least three: free_set_maps (the same for both sides but Ga); short ones:
     # ls_state_maps (the multipliers' weights).
@@ -502,7 +501,7 @@ def batch_sets(layout, alive, w, sides, w_ratio, masks, rel_factor):
     for (plain, Q, absQ, kappa_extra), Ga in zip(sides, Gas):
         kappa = np.where(short, kappa0 * kappa_extra, kappa0)
         ok = rank_ok & (kappa <= PY_COND_MAX)
-        kr = np.maximum(1.0, np.where(short, cw * kappa_extra, cw))
+        kr = np.maximum(1.0, np.where(short, cond * kappa_extra, kappa0))
         ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has = _ls_table(layout, alive, plain, Q,
                                                                     absQ, masks)
         # m = 0.0 + f_0 K_0 (+ f_1 K_1): a missing slot has w = 0 and adds +-0.0, which changes

@@ -222,7 +222,7 @@ class FaultState:
             layout, al, self._w,
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
-            self._w_ratio, _layout(na)[4], REL)
+            _layout(na)[4], REL)
         # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
         # the set is first met (listing all 2^n at build would cost a fault estimate more).
         self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1),
@@ -275,10 +275,19 @@ class FaultState:
         return np.array(self._w)
 
     def _rel(self, mask, nfree, inside):
-        """Round-off factor of a free set solved by closed_form (normal equations: cond^2)."""
-        kappa = self.layout.cond[mask] * self._w_ratio
-        if nfree < 3 and not inside:
-            kappa *= self._wv_cond
+        """Round-off factor of a free set solved by closed_form (normal equations: cond^2).
+
+        Its own condition: with three or more free columns that of B_F W_F^-1/2 (bounded by
+        ``cond_bound``: the set's weights only); short of R^3 the closed form and the gradient
+        do not depend on the weights (``ls_set_maps``), so that of B_F, times W_v's outside
+        Phi. A larger factor is no safer: it lets a wrong sign pass as round-off.
+        """
+        if nfree < 3:
+            kappa = self.layout.cond[mask]
+            if not inside:
+                kappa *= self._wv_cond
+        else:
+            kappa = cond_bound(self.layout, mask, self._w_of)
         kappa = max(1.0, kappa)
         return REL * (kappa * kappa)
 
