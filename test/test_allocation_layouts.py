@@ -655,3 +655,36 @@ def test_weak_thrusters_do_not_widen_a_weight_free_certificate(warm):
         r = alloc.allocate(tau)
         np.testing.assert_allclose(r.u, exact_box(tau, B, lo, hi, s), rtol=0, atol=1e-9)
         assert r.region == 'fixed_point'
+
+
+def test_warm_step_does_not_call_inside_a_tau_its_bound_slack_let_through():
+    """Regression: tau 1e-9 (relative) outside Phi after one just outside, full W_v, s to 0.005.
+
+    warm_step certified the previous pattern (free set {1, 2, 3}, rank 3) with the W_v = I
+    rows and called tau inside ('fixed_point'): but thruster 1's x was past its bound within
+    the certificate's round-off allowance (that set's condition is 7e4), clipped, so B u !=
+    tau. The gauge is 1 + 1.00000008e-9 > 1 + TOL_NEAR: the full path from the same warm
+    state says 'outside' (W_v rows).
+    """
+    B = np.array([[-191.90154681221932, 25.88079663032553, -56.57990951929369,
+                   68.582587974768],
+                  [51.506315036825434, 51.57835482434097, -164.22114597941635,
+                   128.66708179340404],
+                  [63.301807502213386, -11.174957365825868, -62.060032534797145,
+                   -42.05948473395541]])
+    u_min = np.array([-0.4551725193037496, -0.4293402125786828, -0.9679099225263592,
+                      -0.5383062693228036])
+    s = np.array([1.0, 0.02, 1.0, 0.005])
+    W_v = np.array([[0.0018893503842926564, -0.0021729144880130694, 0.004163507354818882],
+                    [-0.0018594873947835283, 0.002781161991806174, -0.003922974151113233],
+                    [0.0013733997744514923, -0.001512176480494509, 0.006868908583892171]])
+    before = [-207.28672625296005, 6.56355380633111, 45.940073026738375]
+    tau = [-207.28672643951813, 6.563553812238308, 45.940073068084445]
+    fast = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
+    full = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
+    full._state.warm_step = lambda *args: (None, None, None)
+    for alloc in (fast, full):
+        alloc.allocate(before)
+    a, b = fast.allocate(tau), full.allocate(tau)
+    assert b.region == 'outside'
+    assert a.region == b.region and a.u.tolist() == b.u.tolist()

@@ -596,9 +596,8 @@ class FaultState:
         pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet). The
         rows side needs no gauge either: outside Phi (``outer``: certified with the W_v rows)
         one facet value beyond 1 + TOL_NEAR proves tau still clearly outside, since the gauge
-        is the largest facet value; inside, a certified pattern whose free set spans R^3 has
-        zero residual with the thrusters within their bounds, which puts tau in Phi (to
-        round-off). When the warm pattern fails, the one its update proposes (the neighbour
+        is the largest facet value; inside, a certified pattern whose free set spans R^3 and
+        whose u (within the bounds) reproduces tau puts tau in Phi (to round-off). When the warm pattern fails, the one its update proposes (the neighbour
         a smooth command moves to) is certified next, with the same rows.
 
         Returns (u, key, inside) when certified; else (None, proposal, side) for ``solve`` to
@@ -620,11 +619,27 @@ class FaultState:
         patterns = self._patterns_in
         out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
         if out.__class__ is list:
-            return (out, key, True) if self._spanning(key) else (None, None, None)
+            return (out, key, True) if self._spanning(key) and \
+                self._reaches(out, t0, t1, t2, tn) else (None, None, None)
         nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, True))
-        if nxt.__class__ is list and self._spanning(out):
+        if nxt.__class__ is list and self._spanning(out) and self._reaches(nxt, t0, t1, t2, tn):
             return nxt, out, True
         return None, out, 'inner'
+
+    def _reaches(self, u, t0, t1, t2, tn):
+        """Return whether B u = tau to round-off: the certified u was not clipped to a bound.
+
+        A certificate lets a free thruster past its bound by its round-off allowance (then
+        clipped), which with a free set of rank 3 can be a tau outside Phi by more than
+        TOL_NEAR; only a u in the box that reproduces tau puts tau in Phi.
+        """
+        (r0, r1, r2), cut = self.B_rows, 1e3 * REL * (tn + self.extent)
+        a = b = c = 0.0
+        for x, y, z, v in zip(r0, r1, r2, u):
+            a += x * v
+            b += y * v
+            c += z * v
+        return abs(a - t0) <= cut and abs(b - t1) <= cut and abs(c - t2) <= cut
 
     def _spanning(self, key):
         """Return whether pattern ``key``'s free set spans R^3 (cached)."""
