@@ -597,8 +597,9 @@ class FaultState:
         rows side needs no gauge either: outside Phi (``outer``: certified with the W_v rows)
         one facet value beyond 1 + TOL_NEAR proves tau still clearly outside, since the gauge
         is the largest facet value; inside, a certified pattern whose free set spans R^3 and
-        whose u (within the bounds) reproduces tau puts tau in Phi (to round-off). When the warm pattern fails, the one its update proposes (the neighbour
-        a smooth command moves to) is certified next, with the same rows.
+        whose u (within the bounds) reproduces tau puts tau in Phi (to round-off). When the
+        warm pattern fails, the one its update proposes (the neighbour a smooth command moves
+        to) is certified next, with the same rows.
 
         Returns (u, key, inside) when certified; else (None, proposal, side) for ``solve`` to
         go on from (side 'outer': tau proven clearly outside; 'inner': the W_v = I rows'
