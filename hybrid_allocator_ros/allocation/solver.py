@@ -222,7 +222,7 @@ class FaultState:
             layout, al, self._w,
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
-            self._w_ratio, _layout(na)[4], REL)
+            _layout(na)[4], REL)
         # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
         # the set is first met (listing all 2^n at build would cost a fault estimate more).
         self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1),
@@ -275,10 +275,19 @@ class FaultState:
         return np.array(self._w)
 
     def _rel(self, mask, nfree, inside):
-        """Round-off factor of a free set solved by closed_form (normal equations: cond^2)."""
-        kappa = self.layout.cond[mask] * self._w_ratio
-        if nfree < 3 and not inside:
-            kappa *= self._wv_cond
+        """Round-off factor of a free set solved by closed_form (normal equations: cond^2).
+
+        Its own condition: with three or more free columns that of B_F W_F^-1/2 (bounded by
+        ``cond_bound``: the set's weights only); short of R^3 the closed form and the gradient
+        do not depend on the weights (``ls_set_maps``), so that of B_F, times W_v's outside
+        Phi. A larger factor is no safer: it lets a wrong sign pass as round-off.
+        """
+        if nfree < 3:
+            kappa = self.layout.cond[mask]
+            if not inside:
+                kappa *= self._wv_cond
+        else:
+            kappa = cond_bound(self.layout, mask, self._w_of)
         kappa = max(1.0, kappa)
         return REL * (kappa * kappa)
 
@@ -587,10 +596,10 @@ class FaultState:
         pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet). The
         rows side needs no gauge either: outside Phi (``outer``: certified with the W_v rows)
         one facet value beyond 1 + TOL_NEAR proves tau still clearly outside, since the gauge
-        is the largest facet value; inside, a certified pattern whose free set spans R^3 has
-        zero residual with the thrusters within their bounds, which puts tau in Phi (to
-        round-off). When the warm pattern fails, the one its update proposes (the neighbour
-        a smooth command moves to) is certified next, with the same rows.
+        is the largest facet value; inside, a certified pattern whose free set spans R^3 and
+        whose u (within the bounds) reproduces tau puts tau in Phi (to round-off). When the
+        warm pattern fails, the one its update proposes (the neighbour a smooth command moves
+        to) is certified next, with the same rows.
 
         Returns (u, key, inside) when certified; else (None, proposal, side) for ``solve`` to
         go on from (side 'outer': tau proven clearly outside; 'inner': the W_v = I rows'
@@ -611,11 +620,27 @@ class FaultState:
         patterns = self._patterns_in
         out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
         if out.__class__ is list:
-            return (out, key, True) if self._spanning(key) else (None, None, None)
+            return (out, key, True) if self._spanning(key) and \
+                self._reaches(out, t0, t1, t2, tn) else (None, None, None)
         nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, True))
-        if nxt.__class__ is list and self._spanning(out):
+        if nxt.__class__ is list and self._spanning(out) and self._reaches(nxt, t0, t1, t2, tn):
             return nxt, out, True
         return None, out, 'inner'
+
+    def _reaches(self, u, t0, t1, t2, tn):
+        """Return whether B u = tau to round-off: the certified u was not clipped to a bound.
+
+        A certificate lets a free thruster past its bound by its round-off allowance (then
+        clipped), which with a free set of rank 3 can be a tau outside Phi by more than
+        TOL_NEAR; only a u in the box that reproduces tau puts tau in Phi.
+        """
+        (r0, r1, r2), cut = self.B_rows, 1e3 * REL * (tn + self.extent)
+        a = b = c = 0.0
+        for x, y, z, v in zip(r0, r1, r2, u):
+            a += x * v
+            b += y * v
+            c += z * v
+        return abs(a - t0) <= cut and abs(b - t1) <= cut and abs(c - t2) <= cut
 
     def _spanning(self, key):
         """Return whether pattern ``key``'s free set spans R^3 (cached)."""
