@@ -2,7 +2,9 @@
 
 The rows are the ones solver.py describes (codegen.py gives their layout). Here they are
 defined for one free set and one pattern at a time, with 3 x 3 (or 2 x 2) algebra on Python
-floats: no BLAS, so the same bits on every CPU. ``batch_sets`` (end of the module) computes the
+floats: no BLAS, so their values are the same bits on every CPU (the round-off tolerances
+take each set's condition number from ``Layout``'s LAPACK SVD, see solver.py). ``batch_sets``
+(end of the module) computes the
 free sets' maps of a fault state all at once with NumPy element-wise operations in the same
 order, which round alike: the same bits as the scalar code (tested), in a fraction of its time.
 So a fault state holds every free set's maps from the start, and a pattern met for the first

@@ -30,8 +30,18 @@ biased by epsilon and slow to converge, see shared/notes/allocation-math.md, sec
 
 Tolerances are scale-invariant: every sign or bound test compares a value with a bound on its
 own round-off, ``REL * (|a| . |tau| + |b|)`` propagated through the same products that built
-it (a running error bound), never with an absolute number. The conditioning limits below make
-those bounds small enough that a pattern certified within them is the optimum's to ~1e-9.
+it (a running error bound), never with an absolute number. The bounds grow with the free set's
+condition number kappa (REL * kappa^2 for the closed form, REL * kappa for the SVD batch), so a
+pattern certified within them is the optimum's to ~1e-12 for a well-conditioned set and to
+~1e-6 (relative to the bounds) for one near COND_MAX, which the SVD batch serves: far below a
+setpoint step (1e-2 of full scale at full_scale 100), not the last bits.
+
+What is the same on every CPU: the values of every row the closed form serves (Python floats
+and NumPy element-wise operations, no BLAS). What is not: each set's condition number
+(``Layout``, from LAPACK's SVD) enters the tolerance columns, and the SVD batch's rows come
+from LAPACK; their last bits follow the CPU's kernel. Decisions within those tolerances and
+hence setpoints agreed under Prescott, SkylakeX and Haswell kernels (the golden tests run
+under two of them).
 
 A fault state costs every free set's maps (closed_form.batch_sets: NumPy element-wise, the
 same bits as the scalar closed form), the pseudoinverse and the gauge; a pattern's rows are
