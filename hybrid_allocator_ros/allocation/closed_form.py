@@ -109,7 +109,7 @@ def _vecmat(x, M):
     return [x[0] * M[0][c] + x[1] * M[1][c] + x[2] * M[2][c] for c in range(3)]
 
 
-def free_set_maps(free, cols, w, Q, absQ):
+def free_set_maps(free, cols, w, absQ):
     """Return what a free set of rank 3 contributes to every pattern that has it.
 
     (K, Ka, G, Ga, M, Ma) as ``pattern_rows`` takes them: per free thruster j its closed-form

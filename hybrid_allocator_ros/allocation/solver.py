@@ -513,7 +513,7 @@ class FaultState:
             maps = ls_state_maps(ls, self._w_of, self.alive)
         else:
             free = [j for j, k in enumerate(key) if k == 0]
-            maps = free_set_maps(free, self._cols, self._w, self._Q[plain], self._absQ[plain])
+            maps = free_set_maps(free, self._cols, self._w, self._absQ[plain])
         return maps, self._rel(mask, nfree, inside)
 
     def python_rows(self, key, inside=True):

@@ -176,10 +176,10 @@ def sweep_partials(parent):
     """Remove ``.*.partial-*`` directories in ``parent`` whose writer is gone; return them.
 
     A writer holds an flock on ``PARTIAL_LOCK`` inside its partial directory for as long as it
-    lives; the kernel releases it when the process ends, however it ends (SIGKILL included).
-    A partial directory whose lock can be taken therefore belongs to no live writer: it is what a
-    killed run left, and the next AtomicBagWriter in the same directory removes it. Directories
-    without a lock file are left alone (they may be another writer's, being created).
+    lives (``lock_free``). A partial directory whose lock can be taken therefore belongs to no
+    live writer: it is what a killed run left, and the next AtomicBagWriter in the same
+    directory removes it. Directories without a lock file are left alone (they may be another
+    writer's, being created).
     """
     removed = []
     try:
@@ -189,21 +189,29 @@ def sweep_partials(parent):
     for entry in entries:
         if not (entry.name.startswith('.') and PARTIAL_TAG in entry.name and entry.is_dir()):
             continue
-        lock = os.path.join(entry.path, PARTIAL_LOCK)
-        try:
-            fd = os.open(lock, os.O_RDONLY | os.O_CLOEXEC)
-        except OSError:
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            continue   # a live writer holds it
-        else:
+        if lock_free(os.path.join(entry.path, PARTIAL_LOCK)):
             shutil.rmtree(entry.path, ignore_errors=True)
             removed.append(Path(entry.path))
-        finally:
-            os.close(fd)
     return removed
+
+
+def lock_free(path):
+    """Return True when ``path`` exists and no live process holds an flock on it.
+
+    The kernel releases a process's flocks when it ends, however it ends (SIGKILL included), so
+    a lock file whose lock can be taken marks what a dead writer or reader left behind.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False     # a live process holds it
+    finally:
+        os.close(fd)     # the lock, if taken, goes with it
+    return True
 
 
 def _crc_patch(f, offset, value):

@@ -45,7 +45,7 @@ import zlib
 
 import yaml
 
-from .bagio import BagError
+from .bagio import BagError, lock_free
 
 if sys.version_info >= (3, 14):  # pragma: no cover - stdlib zstd from 3.14 on
     from compression import zstd
@@ -97,27 +97,13 @@ def sweep_private_dirs(directory=None):
             continue
         lock = os.path.join(entry.path, PRIVATE_LOCK)
         if os.path.lexists(lock):
-            if not _lock_free(lock):
+            if not lock_free(lock):
                 continue
         elif _pid_alive(entry.name.lstrip('.')[len(PRIVATE_PREFIX):].split('-', 1)[0]):
             continue
         shutil.rmtree(entry.path, ignore_errors=True)
         removed.append(Path(entry.path))
     return removed
-
-
-def _lock_free(path):
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return False     # a live reader holds it
-    finally:
-        os.close(fd)     # the lock, if taken, goes with it
-    return True
 
 
 def _pid_alive(text):
