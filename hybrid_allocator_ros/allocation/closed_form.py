@@ -135,18 +135,8 @@ def free_set_maps(free, cols, w, absQ):
     K = {j: [x / w[j] for x in _vecmat(cols[j], Mi)] for j in free}
     EK = [[-x for x in row] for row in Mi]
     EKa = [[abs(x) for x in row] for row in Mi]
-    # |B_F| |K| + I: the magnitude of the residual map's terms.
-    BKa = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-    Ka = {}
-    for j in free:
-        kj = Ka[j] = [abs(x) for x in K[j]]
-        b = cols[j]
-        for r in range(3):
-            ab, row = abs(b[r]), BKa[r]
-            row[0] += ab * kj[0]
-            row[1] += ab * kj[1]
-            row[2] += ab * kj[2]
-    QBKa = BKa if absQ is IDENTITY else _matmul(absQ, BKa)
+    Ka = {j: [abs(x) for x in K[j]] for j in free}
+    QBKa = _residual_magnitude(free, cols, Ka, absQ)
     G, Ga, M, Ma = {}, {}, {}, {}
     for i in range(n):
         if i in K:
@@ -160,6 +150,19 @@ def free_set_maps(free, cols, w, absQ):
     for j in free:
         K[j] = _clean(K[j], Ka[j])
     return K, Ka, G, Ga, M, Ma
+
+
+def _residual_magnitude(free, cols, Ka, absQ):
+    """Return |Q| (|B_F| |K| + I): the magnitude of the residual map's terms, row by row."""
+    BKa = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    for j in free:
+        kj, b = Ka[j], cols[j]
+        for r in range(3):
+            ab, row = abs(b[r]), BKa[r]
+            row[0] += ab * kj[0]
+            row[1] += ab * kj[1]
+            row[2] += ab * kj[2]
+    return BKa if absQ is IDENTITY else _matmul(absQ, BKa)
 
 
 def _clean(row, mag):
@@ -201,15 +204,7 @@ def ls_set_maps(free, cols, Q, absQ):
                 Rr[1] += br * row[1]
                 Rr[2] += br * row[2]
     QR = R if Q is IDENTITY else _matmul(Q, R)
-    BKa = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-    for j in free:
-        kj, b = Ka[j], cols[j]
-        for r in range(3):
-            ab, row = abs(b[r]), BKa[r]
-            row[0] += ab * kj[0]
-            row[1] += ab * kj[1]
-            row[2] += ab * kj[2]
-    QBKa = BKa if absQ is IDENTITY else _matmul(absQ, BKa)
+    QBKa = _residual_magnitude(free, cols, Ka, absQ)
     G, Ga, Cm, Dm = {}, {}, {}, {}
     for i in range(n):
         if i in K:
