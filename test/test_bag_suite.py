@@ -18,6 +18,7 @@ import time
 
 from hybrid_allocator_ros.bag import suite
 from hybrid_allocator_ros.process import find_executable
+from process_util import alive
 import pytest
 
 DATA = Path(__file__).parent / 'data'
@@ -352,14 +353,6 @@ def test_a_manifest_error_names_the_line(tmp_path, stand_in, text, line, words):
     assert f'{manifest}:{line}:' in res.stderr and words in res.stderr, res.stderr
 
 
-def _alive(pid):
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
 def test_a_signal_stops_every_running_case_and_exits_130(tmp_path, stand_in, sig):
     marks = [tmp_path / f'hang{k}' for k in range(2)]
@@ -378,7 +371,7 @@ def test_a_signal_stops_every_running_case_and_exits_130(tmp_path, stand_in, sig
     assert proc.returncode == 130, err
     # Each replay_bag was asked to clean up (SIGINT) and is gone; no report claims a verdict.
     assert [Path(f'{m}.cleaned').read_text() for m in marks] == [str(int(signal.SIGINT))] * 2
-    assert not any(_alive(pid) for pid in pids)
+    assert not any(alive(pid) for pid in pids)
     assert not (tmp_path / 'r.json').exists()
     assert 'interrupted' in err
 
@@ -412,7 +405,7 @@ def test_a_case_past_its_timeout_is_stopped_and_a_regression(tmp_path, stand_in)
     assert '--case-timeout 1 s' in cases['stuck']['error']
     assert Path(f'{mark}.cleaned').exists()   # stopped with SIGINT, so it cleaned up
     assert cases['fine']['verdict'] == 'agree'
-    assert not _alive(int(Path(f'{mark}.pid').read_text()))
+    assert not alive(int(Path(f'{mark}.pid').read_text()))
 
 
 def test_progress_bars_on_a_terminal(tmp_path, stand_in):

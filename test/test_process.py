@@ -11,6 +11,7 @@ from hybrid_allocator_ros import process
 from hybrid_allocator_ros.process import (
     check_domain_id, NodeProcess, NoPrivateDomain, PrivateDomain, ros_environment,
     signals_as_exceptions, Terminated)
+from process_util import alive
 import pytest
 
 PARENT = """
@@ -22,25 +23,17 @@ time.sleep(120)
 """
 
 
-def _alive(pid):
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
-    except FileNotFoundError:
-        return False
-
-
 def test_child_dies_when_its_parent_is_killed():
     parent = subprocess.Popen([sys.executable, '-c', PARENT], stdout=subprocess.PIPE,
                               env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
     child = int(parent.stdout.readline())
-    assert _alive(child)
+    assert alive(child)
     parent.send_signal(signal.SIGKILL)   # no finally, no atexit: only the death signal helps
     parent.wait()
     deadline = time.monotonic() + 10.0
-    while _alive(child) and time.monotonic() < deadline:
+    while alive(child) and time.monotonic() < deadline:
         time.sleep(0.05)
-    if _alive(child):
+    if alive(child):
         os.kill(child, signal.SIGKILL)
         raise AssertionError('the child outlived its SIGKILLed parent')
 

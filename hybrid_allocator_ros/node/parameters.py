@@ -559,10 +559,6 @@ def reconfigure(values, changed, allocator, message_bounds=None, description=Non
         return Candidate(new, settings, bounds, True, time.perf_counter() - start)
     if changed & ALLOCATOR_PARAMETERS:
         new = derive(allocator, values, geometry, n)
-        if new is None:
-            start = time.perf_counter()
-            new = allocator_from(values, message_bounds, geometry, n)
-            return Candidate(new, settings, bounds, True, time.perf_counter() - start)
         return _with_fault_state(Candidate(new, settings, bounds))
     return _with_fault_state(Candidate(allocator, settings, bounds))
 
@@ -584,16 +580,14 @@ def _with_fault_state(candidate):
 
 
 def derive(allocator, values, geometry=None, n=PAPER_N):
-    """Return a copy of ``allocator`` with new solver and output parameters, or None.
+    """Return a copy of ``allocator`` with new solver and output parameters.
 
     For a change that leaves the fault-state parameters alone (tol, max_iterations, mode,
     warm_start, directions, reverse_ratio, thrust_exponent, full_scale): building anew would
     put every cached fault state through its build again (issue 9), so the core's
     ``with_options`` makes a copy that shares them; the node discards ``allocator`` once the
-    copy is in force. None when the core offers no ``with_options`` (the caller builds anew).
+    copy is in force.
     """
-    if not hasattr(allocator, 'with_options'):
-        return None
     kwargs = allocator_kwargs(values, geometry, n)
     return allocator.with_options(
         kwargs['tol'], kwargs['max_iterations'], kwargs['mode'], kwargs['warm_start'],
