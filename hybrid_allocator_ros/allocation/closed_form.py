@@ -54,9 +54,8 @@ class Layout:
         self.ls_cache = {}
         #: _ls_arrays per W_v side: the same, stacked for the batch.
         self.ls_arrays = {}
-        #: _set_table per alive set, _ls_table per (alive set, W_v side).
+        #: batch_sets' _tables per (alive set, W_v sides).
         self.set_tables = {}
-        self.ls_tables = {}
         #: solver._facets per alive set.
         self.facets = {}
         # Facet normals in Python floats (no BLAS): the gauge, and so the scaling mode's
@@ -306,6 +305,10 @@ def cond_bound(layout, mask, w_of):
 # state with NumPy element-wise operations (no reductions, no matmul), written in the same order
 # as the scalar code above: IEEE arithmetic rounds each operation alike wherever it runs, so
 # the maps are the same bits as the scalar code gives one set at a time (tested), on every CPU.
+# A fault estimate's cost is the number of NumPy calls (~1 us each at these sizes), so arrays
+# hold the free sets on their last, contiguous axis (one long inner loop per call), operations
+# of the same kind are stacked into one call, results go straight into the state's maps
+# (``out=``, ``where=``), and what depends only on the alive set and W_v is in ``_tables``.
 
 def _ls_arrays(layout, plain, Q, absQ):
     """``ls_set_maps`` of every independent set of at most two columns, as arrays (cached).
@@ -343,12 +346,6 @@ def _ls_arrays(layout, plain, Q, absQ):
     return out
 
 
-def _vclean(x, mag):
-    """``_clean`` over the last axis (rows of 3)."""
-    cut = _ROUNDOFF * np.maximum(np.maximum(mag[..., 0], mag[..., 1]), mag[..., 2])
-    return np.where(np.abs(x) <= cut[..., None], 0.0, x)
-
-
 # inv3's adjugate, entry by entry, as index pairs into M's nine entries a..i (row-major).
 _A, _B, _C, _D, _E, _F, _G, _H, _I = range(9)
 _ADJ = (np.array([_E, _C, _B, _F, _A, _C, _D, _B, _A]),
@@ -356,163 +353,182 @@ _ADJ = (np.array([_E, _C, _B, _F, _A, _C, _D, _B, _A]),
         np.array([_F, _B, _C, _D, _C, _A, _E, _A, _B]),
         np.array([_H, _I, _E, _I, _G, _F, _G, _H, _D]))
 _SYM = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])          # the normal matrix's 6 entries as a..i
+#: The adjugate's factors (p1, q1, p2, q2) as indices into the normal matrix's 6 entries.
+_ADJ6 = _SYM[np.array(_ADJ)]
 _PAIRS = (np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2]))
-_COF = np.array([0, 3, 6])                             # the cofactors det expands along row 1
-_EYE3 = np.eye(3)
+_EYE3 = np.eye(3)[:, :, None]
 
 
-def _rank3_maps(cols, w, F, absQs):
-    """``free_set_maps``' rank-3 branch for every free set at once (rows of singular sets junk).
+class _Tables:
+    """What ``batch_sets`` needs of an alive set and W_v, apart from the weights (``_tables``).
 
-    Returns K, Ka (free thrusters), M, Ma (saturated) and Ga for each magnitude matrix of
-    ``absQs``; G is zero (no residual).
+    Free sets (S of them) are on the last axis of every array, thrusters (na) and rows of 3
+    before it.
     """
-    S, na = F.shape
-    Bc = np.array(cols)                                               # (na, 3)
-    wv = np.array(w)
-    iw = 1.0 / wv
-    # m00, m01, m02, m11, m12, m22: sum over the free j of b_jr b_jc / w_j, in j's order.
-    terms = np.where(F[:, :, None], (Bc[:, _PAIRS[0]] * Bc[:, _PAIRS[1]] * iw[:, None])[None],
-                     0.0)
-    m = terms[:, 0] + 0.0                   # as the scalar sum: 0.0 + x (no -0.0 survives)
-    for j in range(1, na):
-        m = m + terms[:, j]
-    M9 = m[:, _SYM]
-    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-        p1, q1, p2, q2 = _ADJ
-        adj = M9[:, p1] * M9[:, q1] - M9[:, p2] * M9[:, q2]
-        d = M9[:, :3] * adj[:, _COF]
-        Mi = (adj * (1.0 / (d[:, 0] + d[:, 1] + d[:, 2]))[:, None]).reshape(S, 3, 3)
-        # K_j = (b_j^T Mi) / w_j, the terms summed in _vecmat's order.
-        K = _vvecmat(Bc, Mi) / wv[None, :, None]
-        Ka = np.abs(K)
-        aB = np.abs(Bc)
-        parts = np.where(F[:, :, None, None], aB[None, :, :, None] * Ka[:, :, None, :], 0.0)
-        BKa = _EYE3 + parts[:, 0]
-        for j in range(1, na):
-            BKa = BKa + parts[:, j]
-        # Ga (one per weighting side), Ma and M: _vecmat rows of |b_i| or b_i, stacked.
-        mats = [BKa if absQ is IDENTITY else _vmatmul(np.array(absQ)[None], BKa)
-                for absQ in absQs] + [np.abs(Mi), -Mi]
-        X = np.concatenate([aB[None]] * (len(absQs) + 1) + [Bc[None]])
-        rows = _vvecmat(X[:, None], np.concatenate([m[None] for m in mats]))
-        clean = _vclean(np.concatenate((rows[-1][None], K[None])),
-                        np.concatenate((rows[-2][None], Ka[None])))
-    return clean[1], Ka, clean[0], rows[-2], list(rows[:-2])
+
+    __slots__ = ('na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx', 'extra',
+                 'fill_max', 'fill_min', 'BB', 'X3', 'aBp', 'aBg', 'absQ', 'LS', 'R3S', 'slot',
+                 'CD', 'KK', 'T01')
 
 
-def _vvecmat(x, M):
-    """_vecmat of rows x (..., na, 3) with matrices M (..., S, 3, 3): (..., S, na, 3)."""
-    return (x[..., 0, None] * M[..., None, 0, :] + x[..., 1, None] * M[..., None, 1, :]
-            + x[..., 2, None] * M[..., None, 2, :])
-
-
-def _vmatmul(A, B):
-    """_matmul of (S, 3, 3) stacks, element-wise in its order."""
-    return (A[:, :, 0, None] * B[:, None, 0, :] + A[:, :, 1, None] * B[:, None, 1, :]
-            + A[:, :, 2, None] * B[:, None, 2, :])
-
-
-def _set_table(layout, alive, masks):
-    """Return what the free sets of an alive set need apart from the weights and W_v (cached).
-
-    Returns (F, short, rank_ok, cond, gmask): the free sets (S, na), which are short of R^3,
-    which have independent columns, their condition numbers (healthy B) and global masks.
-    """
-    key = tuple(alive)
-    out = layout.set_tables.get(key)
-    if out is None:
-        F = masks.astype(bool)
-        nfree = F.sum(axis=1)
-        gmask = (F * np.array([1 << i for i in alive])).sum(axis=1)
-        short = nfree < 3
-        rank_ok = np.array(layout.rank)[gmask] == np.minimum(nfree, 3)
-        out = layout.set_tables[key] = (F, short, rank_ok, np.array(layout.cond)[gmask], gmask)
-    return out
-
-
-def _ls_table(layout, alive, plain, Q, absQ, masks):
-    """``ls_set_maps`` of an alive set's independent short free sets, gathered (cached).
-
-    Returns (ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has): which sets, per thruster its row
-    (K free, G saturated) and magnitude, the multiplier coefficients Cm, Dm per free slot, each
-    slot's K row and magnitude, its local thruster number and whether it exists.
-    """
-    key = (tuple(alive), plain)
-    out = layout.ls_tables.get(key)
-    if out is not None:
-        return out
-    F, short, rank_ok, _, gmask = _set_table(layout, alive, masks)
-    na = len(alive)
+def _tables(layout, alive, sides, masks):
+    """Return the ``_Tables`` of an alive set and the sides of ``batch_sets`` (cached)."""
+    key = (tuple(alive), tuple((plain, kx) for plain, _, _, kx in sides))
+    t = layout.set_tables.get(key)
+    if t is not None:
+        return t
+    t = _Tables()
+    na, S = len(alive), masks.shape[0]
+    t.na, t.S = na, S
+    F = masks.astype(bool)                                            # (S, na)
+    nfree = F.sum(axis=1)
+    gmask = (F * np.array([1 << i for i in alive])).sum(axis=1)
+    short = nfree < 3
+    rank_ok = np.array(layout.rank)[gmask] == np.minimum(nfree, 3)
+    cond = np.array(layout.cond)[gmask]
+    empty = nfree == 0
+    t.F, t.FT, t.short, t.rank_ok = F, np.ascontiguousarray(F.T), short, rank_ok
+    # cond_bound is 1 for the empty set: its weights' max and min taken as 1, its cond as 1.
+    t.fill_max = np.where(empty, 1.0, 0.0)[:, None]
+    t.fill_min = np.where(empty, 1.0, np.inf)[:, None]
+    t.cond1 = np.where(empty, 1.0, cond)
+    t.kx = np.array([side[3] for side in sides])[:, None]              # (sides, 1)
+    t.extra = bool((t.kx != 1.0).any())
+    t.condx = cond * t.kx
+    Bc = np.array([layout.cols[i] for i in alive])                    # (na, 3)
+    aB = np.abs(Bc)
+    t.BB = Bc[:, _PAIRS[0]] * Bc[:, _PAIRS[1]]                        # b_jr b_jc, (na, 6)
+    # _vecmat's x of b^T Mi, b^T (-Mi) and |b|^T |Mi|, by row r: (3, na, 3, 1, 1).
+    t.X3 = np.stack([Bc.T, Bc.T, aB.T], axis=2)[:, :, :, None, None]
+    t.aBp = aB[:, :, None, None]                                      # (na, 3, 1, 1)
+    t.aBg = aB.T[:, :, None, None]                                    # (3, na, 1, 1)
+    t.absQ = [(k, np.array(side[2])[:, :, None, None]) for k, side in enumerate(sides)
+              if side[2] is not IDENTITY]
+    # Which sets take the short sets' maps, and which thrusters the rank-3 multipliers.
     ls = short & rank_ok
-    lrow, slots, Kg, Kag, Gg, Gag, Cg, Dg = _ls_arrays(layout, plain, Q, absQ)
-    al = np.array(alive)
-    g = np.where(ls, lrow[gmask], 0)
-    lsm = ls[:, None, None]
-    Fe = F[..., None]
-    KGl = np.where(lsm, np.where(Fe, Kg[g][:, al], Gg[g][:, al]), 0.0)
-    KGal = np.where(lsm, np.where(Fe, Kag[g][:, al], Gag[g][:, al]), 0.0)
-    Cl = np.where(lsm, Cg[g][:, al], 0.0)
-    Dl = np.where(lsm, Dg[g][:, al], 0.0)
-    gslot = slots[g]                                                  # (S, 2) global or -1
-    has = ls[:, None] & (gslot >= 0)
-    local = np.full(layout.n, -1, dtype=np.intp)
-    local[al] = np.arange(na)
-    slot = np.where(has, local[np.where(gslot >= 0, gslot, 0)], 0)
-    gs = np.where(has, gslot, 0)
-    Kslot = Kg[g[:, None], gs]                                        # (S, 2, 3)
-    Kaslot = Kag[g[:, None], gs]
-    out = layout.ls_tables[key] = (ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has)
-    return out
+    t.LS = ls
+    t.R3S = (~t.FT & ~short & rank_ok)[:, None, None, :]              # (na, 1, 1, S)
+    ns = len(sides)
+    # The short sets' weight-free rows (T01) and their multipliers' coefficients.
+    t.T01 = T01 = np.zeros((ns, na, 2, 3, S))
+    t.CD = np.zeros((ns, 2, na, 2, S))
+    t.KK = np.zeros((ns, 2, 1, 2, 3, S))
+    for k, (plain, Q, absQ, _) in enumerate(sides):
+        lrow, slots, Kg, Kag, Gg, Gag, Cg, Dg = _ls_arrays(layout, plain, Q, absQ)
+        al = np.array(alive)
+        g = np.where(ls, lrow[gmask], 0)
+        lsm = ls[:, None, None]
+        Fe = F[..., None]
+        T01[k, :, 0] = np.where(lsm, np.where(Fe, Kg[g][:, al], Gg[g][:, al]), 0.0).transpose(
+            1, 2, 0)
+        T01[k, :, 1] = np.where(lsm, np.where(Fe, Kag[g][:, al], Gag[g][:, al]), 0.0).transpose(
+            1, 2, 0)
+        # m = 0.0 + f_0 K_0 (+ f_1 K_1), f = -w_j C (= w_j (-C), the same bits) and
+        # w_j D for the magnitude: a missing slot has w = 0 and adds +-0.0, which changes no
+        # sum that starts at 0.0 (ls_state_maps adds existing slots only).
+        t.CD[k, :, :, 0] = -np.where(lsm, Cg[g][:, al], 0.0).transpose(2, 1, 0)
+        t.CD[k, :, :, 1] = np.where(lsm, Dg[g][:, al], 0.0).transpose(2, 1, 0)
+        gslot = slots[g]                                              # (S, 2) global or -1
+        has = ls[:, None] & (gslot >= 0)
+        local = np.full(layout.n, -1, dtype=np.intp)
+        local[al] = np.arange(na)
+        gs = np.where(has, gslot, 0)
+        t.KK[k, :, 0, 0] = Kg[g[:, None], gs].transpose(1, 2, 0)      # (2, 3, S)
+        t.KK[k, :, 0, 1] = Kag[g[:, None], gs].transpose(1, 2, 0)
+        # Each slot's weight: its thruster's, or w = 0 (index na) when missing.
+        t.slot = np.where(has, local[np.where(gslot >= 0, gslot, 0)], na).T.copy()
+    layout.set_tables[key] = t
+    return t
 
 
 def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
 
-    ``alive`` the alive thrusters (columns of ``layout``), ``w`` their weights, ``sides`` a
-    sequence of (plain, Q, absQ, kappa_extra): whether the stage-1 weighting is the identity,
-    the weighting and its magnitude (``IDENTITY`` inside Phi), and the factor the conditioning
-    of a set short of R^3 takes from W_v (1 inside Phi); ``masks`` the free sets
-    (solver._layout), ``rel_factor`` REL.
+    ``alive`` the alive thrusters (columns of ``layout``), ``w`` their weights (a list),
+    ``sides`` a sequence of (plain, Q, absQ, kappa_extra): whether the stage-1 weighting is
+    the identity, the weighting and its magnitude (``IDENTITY`` inside Phi), and the factor
+    the conditioning of a set short of R^3 takes from W_v (1 inside Phi); ``masks`` the free
+    sets (solver._layout), ``rel_factor`` REL.
 
-    Returns {plain: (KG, KGa, M, Ma (S, na, 3), ok (S,), rel (S,))}: per set and thruster the
-    closed-form row (free) or stage-1 gradient row (saturated) and its magnitude row, the
-    stage-2 multiplier row and its magnitude (+0.0 on free thrusters), whether ``pattern_rows``
-    serves the set (False: rank-deficient or too ill-conditioned, the SVD batch's; its rows
-    are then meaningless) and its round-off factor. That is ``free_set_maps`` /
-    ``ls_state_maps`` and ``_rel`` of every set, the same bits (tested), element-wise.
+    Returns {plain: (flat (S, 12 na), ok (S,), rel (S,))}: per set and thruster i,
+    flat[set, 12 i:12 i + 12] is the closed-form row (free) or stage-1 gradient row
+    (saturated) and its magnitude row, the stage-2 multiplier row and its magnitude (+0.0 on
+    free thrusters); ``ok`` whether ``pattern_rows`` serves the set (False: rank-deficient or
+    too ill-conditioned, the SVD batch's; its rows are then meaningless) and ``rel`` its
+    round-off factor. That is ``free_set_maps`` / ``ls_state_maps`` and ``_rel`` of every
+    set, the same bits (tested), element-wise.
     """
-    cols = [layout.cols[i] for i in alive]
-    F, short, rank_ok, cond, _ = _set_table(layout, alive, masks)
-    wv = np.array(w)
-    # cond_bound of every set: its own weights enter through sqrt(w_max / w_min); 1 when empty.
-    wmax = np.where(F, wv, 0.0).max(axis=1)                          # weights are >= 1
-    wmin = np.where(F, wv, np.inf).min(axis=1)
-    kappa0 = np.where(wmax > 0.0, cond * np.sqrt(wmax / wmin), 1.0)
-    # Per free set: K, Ka on the free thrusters; G, Ga, M, Ma on the saturated ones. Sets of
-    # at least three: free_set_maps (the same for both sides but Ga); short ones:
-    # ls_state_maps (the multipliers' weights).
-    K, Ka, Ms, Mas, Gas = _rank3_maps(cols, w, F, [side[2] for side in sides])
-    Fe = F[..., None]
-    out = {}
-    for (plain, Q, absQ, kappa_extra), Ga in zip(sides, Gas):
-        kappa = np.where(short, kappa0 * kappa_extra, kappa0)
-        ok = rank_ok & (kappa <= PY_COND_MAX)
-        kr = np.maximum(1.0, np.where(short, cond * kappa_extra, kappa0))
-        ls, KGl, KGal, Cl, Dl, Kslot, Kaslot, slot, has = _ls_table(layout, alive, plain, Q,
-                                                                    absQ, masks)
-        # m = 0.0 + f_0 K_0 (+ f_1 K_1): a missing slot has w = 0 and adds +-0.0, which changes
-        # no sum that starts at 0.0 (ls_state_maps adds existing slots only).
-        wj = wv[slot] * has                                            # (S, 2)
-        p = (-wj[:, None, :] * Cl)[..., None] * Kslot[:, None, :, :]    # (S, na, 2, 3)
-        pa = (wj[:, None, :] * Dl)[..., None] * Kaslot[:, None, :, :]
-        m = _vclean(p[:, :, 0] + 0.0 + p[:, :, 1], pa[:, :, 0] + 0.0 + pa[:, :, 1])
-        ma = pa[:, :, 0] + 0.0 + pa[:, :, 1]
-        lsm = ls[:, None, None]
-        # +0.0 on the free thrusters so that pattern_rows' products give its literal zeros.
-        out[plain] = (np.where(lsm, KGl, np.where(Fe, K, 0.0)),
-                      np.where(lsm, KGal, np.where(Fe, Ka, Ga)),
-                      np.where(Fe, 0.0, np.where(lsm, m, Ms)),
-                      np.where(Fe, 0.0, np.where(lsm, ma, Mas)),
-                      ok, rel_factor * (kr * kr))
-    return out
+    t = _tables(layout, alive, sides, masks)
+    na, S = t.na, t.S
+    wv0 = np.array(w + [0.0])
+    wv = wv0[:na]
+    # cond_bound of every set: its own weights enter through sqrt(w_max / w_min).
+    wmax = np.where(t.F, wv, t.fill_max).max(axis=1)
+    wmin = np.where(t.F, wv, t.fill_min).min(axis=1)
+    kappa0 = t.cond1 * np.sqrt(wmax / wmin)
+    kappa = np.where(t.short, kappa0 * t.kx, kappa0) if t.extra else kappa0
+    ok = t.rank_ok & (kappa <= PY_COND_MAX)
+    kr = np.maximum(1.0, np.where(t.short, t.condx, kappa0))
+    rel = rel_factor * (kr * kr)
+    # free_set_maps' rank-3 branch for every set (rows of sets short of it or singular are
+    # junk and not copied). m00, m01, m02, m11, m12, m22: sum over the free j of
+    # b_jr b_jc / w_j, in j's order, from 0.0 (no -0.0 survives).
+    terms = np.where(t.FT[:, None, :], (t.BB * (1.0 / wv)[:, None])[:, :, None], 0.0)
+    m = terms[0] + 0.0                                                # (6, S)
+    for j in range(1, na):
+        m += terms[j]
+    # inv3: the adjugate's products p1 q1 and p2 q2 in one call, det along the first row.
+    f = m[_ADJ6]                                                      # (4, 9, S)
+    pq = f[0::2] * f[1::2]
+    adj = pq[0] - pq[1]
+    d = m[:3] * adj[0::3]
+    Mi = np.empty((3, 9, S))                                          # Mi, -Mi, |Mi|
+    KK = np.empty((na, 2, 3, S))                                      # K, |K| per thruster
+    ns = len(sides)
+    GA = np.zeros((ns, na, 2, 3, S))                                  # 0, Ga per side
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        np.multiply(adj, 1.0 / (d[0] + d[1] + d[2]), out=Mi[0])
+        np.negative(Mi[0], out=Mi[1])
+        np.abs(Mi[0], out=Mi[2])
+        # _vecmat rows b_j^T Mi (K_j before / w_j), b_i^T (-Mi) (M_i) and |b_i|^T |Mi| (Ma_i).
+        p = t.X3 * Mi.reshape(3, 3, 3, S).transpose(1, 0, 2, 3)[:, None]  # (3, na, 3, 3, S)
+        V = p[0] + p[1]
+        V += p[2]                                                     # (na, 3, 3, S)
+        np.divide(V[:, 0], wv[:, None, None], out=KK[:, 0])
+        np.abs(KK[:, 0], out=KK[:, 1])
+        # |Q| (|B_F| |K| + I) (_residual_magnitude): |K_j| of the free j added to I in j's
+        # order (+0.0 for the others, which changes no sum of magnitudes from I).
+        parts = t.aBp * np.where(t.FT[:, None, :], KK[:, 1], 0.0)[:, None]  # (na, 3, 3, S)
+        QB = np.empty((ns, 3, 3, S))
+        np.add(_EYE3, parts[0], out=QB[0])
+        for j in range(1, na):
+            np.add(QB[0], parts[j], out=QB[0])
+        for k, absQ in t.absQ:
+            q = absQ * QB[0][None]                                    # _matmul's terms
+            np.add(q[:, 0], q[:, 1], out=QB[k])
+            QB[k] += q[:, 2]
+        # Ga_i = |b_i|^T that, per side.
+        g = t.aBg * QB[:, :, None]                                    # (sides, 3, na, 3, S)
+        np.add(g[:, 0] + g[:, 1], g[:, 2], out=GA[:, :, 1])
+        # The rank-3 sets' rows: K (free) or 0 (saturated) and their magnitudes; the short
+        # sets' from ls_set_maps; rank-deficient sets' are junk.
+        G1 = np.where(t.LS, t.T01, np.where(t.FT[:, None, None, :], KK, GA))
+        # ls_state_maps' multipliers of the short sets: m (and its magnitude) = 0.0 + f_0 K_0
+        # (+ f_1 K_1) with f = w_j (-C, D) of each slot's weight (0.0 on other sets).
+        f = wv0[t.slot][None, :, None, None, :] * t.CD                # (sides, 2, na, 2, S)
+        p = f[:, :, :, :, None] * t.KK                                # (sides, 2, na, 2, 3, S)
+        mm = p[:, 0] + 0.0
+        mm += p[:, 1]
+        G2 = np.where(t.R3S, V[:, 1:3], mm)                           # M, Ma
+        # _clean of every row: x (KG, M) to +0.0 within 8 eps of its magnitude row (KGa, Ma).
+        # The short sets' K and G rows are clean already (ls_set_maps); cleaning is idempotent.
+        Z = np.empty((ns, na, 2, 2, 3, S))
+        mag = Z[:, :, :, 1]
+        mag[:, :, 0] = G1[:, :, 1]
+        mag[:, :, 1] = G2[:, :, 1]
+        x = np.stack((G1[:, :, 0], G2[:, :, 0]), axis=2)
+        cut = _ROUNDOFF * np.maximum(np.maximum(mag[..., 0, :], mag[..., 1, :]), mag[..., 2, :])
+        Z[:, :, :, 0] = np.where(np.abs(x) <= cut[..., None, :], 0.0, x)
+    flat = Z.reshape(ns, na * 12, S)
+    return {plain: (flat[k].T, ok if ok.ndim == 1 else ok[k], rel[k])
+            for k, (plain, _, _, _) in enumerate(sides)}

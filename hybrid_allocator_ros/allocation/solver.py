@@ -228,15 +228,13 @@ class FaultState:
         # only its own rows (pattern_rows). Outside Phi a W_v other than I has maps of its own.
         self._free_id = _layout(na)[3].tolist()
         self._set_maps = {}
-        sets = batch_sets(
+        # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
+        # the set is first met (listing all 2^n at build would cost a fault estimate more).
+        self._sets = batch_sets(
             layout, al, self._w,
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
             _layout(na)[4], REL)
-        # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
-        # the set is first met (listing all 2^n at build would cost a fault estimate more).
-        self._sets = {side: (np.concatenate(maps[:4], axis=-1).reshape(len(maps[4]), -1),
-                             maps[4], maps[5]) for side, maps in sets.items()}
         rows = []
         for (b0, b1, b2), w, lo, hi in zip(self._cols, self._w, self.lo, self.hi):
             rows += (b0, b1, b2, abs(b0), abs(b1), abs(b2), w, lo, hi)
