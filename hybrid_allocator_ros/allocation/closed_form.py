@@ -366,9 +366,9 @@ class _Tables:
     before it.
     """
 
-    __slots__ = ('na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx', 'extra',
-                 'fill_max', 'fill_min', 'BB', 'X3', 'aBp', 'aBg', 'absQ', 'LS', 'R3S', 'slot',
-                 'CD', 'KK', 'T01')
+    __slots__ = ('na', 'S', 'F', 'FT', 'FTf', 'short', 'rank_ok', 'cond1', 'condx', 'kx', 'extra',
+                 'fill_max', 'fill_min', 'BB', 'X3', 'aBp', 'aBg', 'absQ', 'LS', 'slot',
+                 'CD', 'KK', 'LS0')
 
 
 def _tables(layout, alive, sides, masks):
@@ -388,6 +388,7 @@ def _tables(layout, alive, sides, masks):
     cond = np.array(layout.cond)[gmask]
     empty = nfree == 0
     t.F, t.FT, t.short, t.rank_ok = F, np.ascontiguousarray(F.T), short, rank_ok
+    t.FTf = t.FT.astype(float)
     # cond_bound is 1 for the empty set: its weights' max and min taken as 1, its cond as 1.
     t.fill_max = np.where(empty, 1.0, 0.0)[:, None]
     t.fill_min = np.where(empty, 1.0, np.inf)[:, None]
@@ -404,13 +405,12 @@ def _tables(layout, alive, sides, masks):
     t.aBg = aB.T[:, :, None, None]                                    # (3, na, 1, 1)
     t.absQ = [(k, np.array(side[2])[:, :, None, None]) for k, side in enumerate(sides)
               if side[2] is not IDENTITY]
-    # Which sets take the short sets' maps, and which thrusters the rank-3 multipliers.
-    ls = short & rank_ok
-    t.LS = ls
-    t.R3S = (~t.FT & ~short & rank_ok)[:, None, None, :]              # (na, 1, 1, S)
+    # The sets that take the short sets' maps.
+    t.LS = ls = short & rank_ok
     ns = len(sides)
-    # The short sets' weight-free rows (T01) and their multipliers' coefficients.
-    t.T01 = T01 = np.zeros((ns, na, 2, 3, S))
+    # The short sets' weight-free rows (LS0: K or G, magnitude; 0, 0 for the multipliers)
+    # and their multipliers' coefficients.
+    t.LS0 = LS0 = np.zeros((ns, na, 2, 2, 3, S))
     t.CD = np.zeros((ns, 2, na, 2, S))
     t.KK = np.zeros((ns, 2, 1, 2, 3, S))
     for k, (plain, Q, absQ, _) in enumerate(sides):
@@ -419,9 +419,9 @@ def _tables(layout, alive, sides, masks):
         g = np.where(ls, lrow[gmask], 0)
         lsm = ls[:, None, None]
         Fe = F[..., None]
-        T01[k, :, 0] = np.where(lsm, np.where(Fe, Kg[g][:, al], Gg[g][:, al]), 0.0).transpose(
+        LS0[k, :, 0, 0] = np.where(lsm, np.where(Fe, Kg[g][:, al], Gg[g][:, al]), 0.0).transpose(
             1, 2, 0)
-        T01[k, :, 1] = np.where(lsm, np.where(Fe, Kag[g][:, al], Gag[g][:, al]), 0.0).transpose(
+        LS0[k, :, 0, 1] = np.where(lsm, np.where(Fe, Kag[g][:, al], Gag[g][:, al]), 0.0).transpose(
             1, 2, 0)
         # m = 0.0 + f_0 K_0 (+ f_1 K_1), f = -w_j C (= w_j (-C), the same bits) and
         # w_j D for the magnitude: a missing slot has w = 0 and adds +-0.0, which changes no
@@ -471,9 +471,10 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     kr = np.maximum(1.0, np.where(t.short, t.condx, kappa0))
     rel = rel_factor * (kr * kr)
     # free_set_maps' rank-3 branch for every set (rows of sets short of it or singular are
-    # junk and not copied). m00, m01, m02, m11, m12, m22: sum over the free j of
+    # junk and not taken). m00, m01, m02, m11, m12, m22: sum over the free j of
     # b_jr b_jc / w_j, in j's order, from 0.0 (no -0.0 survives).
-    terms = np.where(t.FT[:, None, :], (t.BB * (1.0 / wv)[:, None])[:, :, None], 0.0)
+    # (A term of a thruster not in the set is +-0.0, which changes no sum from 0.0.)
+    terms = (t.BB * (1.0 / wv)[:, None])[:, :, None] * t.FTf[:, None, :]   # (na, 6, S)
     m = terms[0] + 0.0                                                # (6, S)
     for j in range(1, na):
         m += terms[j]
@@ -483,22 +484,27 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     adj = pq[0] - pq[1]
     d = m[:3] * adj[0::3]
     Mi = np.empty((3, 9, S))                                          # Mi, -Mi, |Mi|
-    KK = np.empty((na, 2, 3, S))                                      # K, |K| per thruster
     ns = len(sides)
-    GA = np.zeros((ns, na, 2, 3, S))                                  # 0, Ga per side
+    # The rows by thruster, group (KG and M) and row or magnitude, as the flat maps hold them:
+    # a rank-3 set's free thrusters (RF: K, |K|; 0, 0), saturated ones per side (RS: 0, Ga;
+    # M, Ma)
+    RF = np.zeros((na, 2, 2, 3, S))
+    RS = np.zeros((ns, na, 2, 2, 3, S))
+    # and a short set's (SR: ls_set_maps' K or G and magnitude; the multipliers m, ma).
+    SR = t.LS0.copy()
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
         np.multiply(adj, 1.0 / (d[0] + d[1] + d[2]), out=Mi[0])
         np.negative(Mi[0], out=Mi[1])
         np.abs(Mi[0], out=Mi[2])
         # _vecmat rows b_j^T Mi (K_j before / w_j), b_i^T (-Mi) (M_i) and |b_i|^T |Mi| (Ma_i).
         p = t.X3 * Mi.reshape(3, 3, 3, S).transpose(1, 0, 2, 3)[:, None]  # (3, na, 3, 3, S)
-        V = p[0] + p[1]
-        V += p[2]                                                     # (na, 3, 3, S)
-        np.divide(V[:, 0], wv[:, None, None], out=KK[:, 0])
-        np.abs(KK[:, 0], out=KK[:, 1])
+        v = p[0] + p[1]
+        np.add(v[:, 1:], p[2][:, 1:], out=RS[:, :, 1])
+        np.divide(v[:, 0] + p[2][:, 0], wv[:, None, None], out=RF[:, 0, 0])
+        np.abs(RF[:, 0, 0], out=RF[:, 0, 1])
         # |Q| (|B_F| |K| + I) (_residual_magnitude): |K_j| of the free j added to I in j's
         # order (+0.0 for the others, which changes no sum of magnitudes from I).
-        parts = t.aBp * np.where(t.FT[:, None, :], KK[:, 1], 0.0)[:, None]  # (na, 3, 3, S)
+        parts = t.aBp * (RF[:, 0, 1] * t.FTf[:, None, :])[:, None]   # (na, 3, 3, S)
         QB = np.empty((ns, 3, 3, S))
         np.add(_EYE3, parts[0], out=QB[0])
         for j in range(1, na):
@@ -509,26 +515,19 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
             QB[k] += q[:, 2]
         # Ga_i = |b_i|^T that, per side.
         g = t.aBg * QB[:, :, None]                                    # (sides, 3, na, 3, S)
-        np.add(g[:, 0] + g[:, 1], g[:, 2], out=GA[:, :, 1])
-        # The rank-3 sets' rows: K (free) or 0 (saturated) and their magnitudes; the short
-        # sets' from ls_set_maps; rank-deficient sets' are junk.
-        G1 = np.where(t.LS, t.T01, np.where(t.FT[:, None, None, :], KK, GA))
+        np.add(g[:, 0] + g[:, 1], g[:, 2], out=RS[:, :, 0, 1])
         # ls_state_maps' multipliers of the short sets: m (and its magnitude) = 0.0 + f_0 K_0
         # (+ f_1 K_1) with f = w_j (-C, D) of each slot's weight (0.0 on other sets).
         f = wv0[t.slot][None, :, None, None, :] * t.CD                # (sides, 2, na, 2, S)
         p = f[:, :, :, :, None] * t.KK                                # (sides, 2, na, 2, 3, S)
-        mm = p[:, 0] + 0.0
-        mm += p[:, 1]
-        G2 = np.where(t.R3S, V[:, 1:3], mm)                           # M, Ma
+        np.add(p[:, 0], 0.0, out=SR[:, :, 1])
+        SR[:, :, 1] += p[:, 1]
+        Z = np.where(t.LS, SR, np.where(t.FT[:, None, None, None, :], RF, RS))
         # _clean of every row: x (KG, M) to +0.0 within 8 eps of its magnitude row (KGa, Ma).
         # The short sets' K and G rows are clean already (ls_set_maps); cleaning is idempotent.
-        Z = np.empty((ns, na, 2, 2, 3, S))
-        mag = Z[:, :, :, 1]
-        mag[:, :, 0] = G1[:, :, 1]
-        mag[:, :, 1] = G2[:, :, 1]
-        x = np.stack((G1[:, :, 0], G2[:, :, 0]), axis=2)
+        x, mag = Z[:, :, :, 0], Z[:, :, :, 1]
         cut = _ROUNDOFF * np.maximum(np.maximum(mag[..., 0, :], mag[..., 1, :]), mag[..., 2, :])
-        Z[:, :, :, 0] = np.where(np.abs(x) <= cut[..., None, :], 0.0, x)
+        x[...] = np.where(np.abs(x) <= cut[..., None, :], 0.0, x)
     flat = Z.reshape(ns, na * 12, S)
     return {plain: (flat[k].T, ok if ok.ndim == 1 else ok[k], rel[k])
             for k, (plain, _, _, _) in enumerate(sides)}
