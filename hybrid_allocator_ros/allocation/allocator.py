@@ -480,6 +480,7 @@ def check_fault_bounds(fault_bounds, n):
     if s.shape != (n,):
         raise ValueError(f'fault_bounds must be {n} values (one per thruster), got shape '
                          f'{s.shape}: {fault_bounds!r}')
-    if not ((s >= 0.0) & (s <= 1.0)).all():       # NaN fails both
+    # In Python floats: n comparisons cost less than NumPy's calls (a fault estimate's cost).
+    if not all(0.0 <= x <= 1.0 for x in s.tolist()):       # NaN fails both
         raise ValueError(f'fault_bounds must be in [0, 1] each, got {s.tolist()}')
     return s

@@ -56,8 +56,9 @@ class Layout:
         self.ls_arrays = {}
         #: batch_sets' _tables per (alive set, W_v sides).
         self.set_tables = {}
-        #: solver._facets per alive set.
+        #: solver._facets and solver._alive_set per alive set.
         self.facets = {}
+        self.alive_sets = {}
         # Facet normals in Python floats (no BLAS): the gauge, and so the scaling mode's
         # alpha, round alike on every CPU.
         self.pairs, self.normals, self.proj = [], [], []

@@ -112,24 +112,49 @@ def weighting(W_v, cond=None):
 
 
 def _layout(na):
-    """Patterns and free sets of na thrusters (depend on na only, cached per process)."""
+    """Patterns and free sets of na thrusters (depend on na only, cached per process).
+
+    (keys, index of each key, keys as an array, each key's free set, the free sets' masks, the
+    free sets as a list.)
+    """
     lay = _LAYOUTS.get(na)
     if lay is None:
         keys = list(itertools.product((0, 1, -1), repeat=na))
         K = np.array(keys, dtype=int).reshape(len(keys), na)
         free_id = ((K == 0) * (1 << np.arange(na))).sum(axis=1)
         masks = ((np.arange(1 << na)[:, None] >> np.arange(na)) & 1).astype(float)
-        lay = (keys, {k: m for m, k in enumerate(keys)}, K, free_id, masks)
+        lay = (keys, {k: m for m, k in enumerate(keys)}, K, free_id, masks, free_id.tolist())
         _LAYOUTS[na] = lay
     return lay
+
+
+class _AliveSet:
+    """What a fault state takes from B for its alive thrusters (``_alive_set``)."""
+
+    __slots__ = ('cols', 'B_rows', 'mask', 'row_sum', 'col_rows')
+
+
+def _alive_set(layout, alive):
+    """Return the ``_AliveSet`` of the alive thrusters (cached per allocator)."""
+    a = layout.alive_sets.get(alive)
+    if a is None:
+        a = layout.alive_sets[alive] = _AliveSet()
+        a.cols = [layout.cols[i] for i in alive]
+        a.B_rows = tuple(tuple(b[r] for b in a.cols) for r in range(3))
+        a.mask = sum(1 << i for i in alive)
+        # The max row sum of |B|: times the largest bound, the size of Phi.
+        a.row_sum = max(sum(abs(x) for x in row) for row in a.B_rows) if alive else 0.0
+        a.col_rows = [(b0, b1, b2, abs(b0), abs(b1), abs(b2)) for b0, b1, b2 in a.cols]
+    return a
 
 
 def _facets(layout, alive):
     """Facet normals of Phi over the alive thrusters and their patterns (cached per allocator).
 
-    Returns ([(normal, projections of the alive columns on it, pair)], {+-(index + 1): the
-    facet's pattern}): the generators of a facet free, the others toward its outward normal.
-    The bounds do not enter, so a fault state only computes the facets' offsets.
+    Returns ([(normal, projections of the alive columns on it, their magnitudes, pair)],
+    {+-(index + 1): the facet's pattern}): the generators of a facet free, the others toward
+    its outward normal. The bounds do not enter, so a fault state only computes the facets'
+    offsets.
     """
     out = layout.facets.get(alive)
     if out is None:
@@ -139,7 +164,7 @@ def _facets(layout, alive):
             if i not in pos or j not in pos:
                 continue
             pa = tuple(proj[k] for k in alive)
-            rows.append((nrm, pa, (i, j)))
+            rows.append((nrm, pa, tuple(abs(p) for p in pa), (i, j)))
             cut = 1e-12 * max(abs(p) for p in pa)
             key = tuple((1 if p > 0.0 else -1) if abs(p) > cut else 0 for p in pa)
             keys[len(rows)] = key
@@ -173,12 +198,14 @@ class FaultState:
     def __init__(self, B, fault_bounds, u_min, u_max, W_v, epsilon, compiled=True,
                  layout=None, wv_cond=None):
         B = np.asarray(B, dtype=float)
-        s_all = [float(x) for x in fault_bounds]
+        s_all = fault_bounds.tolist() if hasattr(fault_bounds, 'tolist') else \
+            [float(x) for x in fault_bounds]
         self.n = B.shape[1]
         self.layout = layout = layout or Layout(B, RANK_CUT)
         self.alive = tuple(i for i, x in enumerate(s_all) if x > DEAD_BOUND)
         al = list(self.alive)
         na = len(al)
+        aset = _alive_set(layout, self.alive)
         self._B, self._s_all, self._u_box = B, s_all, (u_min, u_max)
         sa = [s_all[i] for i in al]
         u_min = u_min.tolist() if hasattr(u_min, 'tolist') else list(u_min)
@@ -186,14 +213,14 @@ class FaultState:
         self.lo = tuple(x * u_min[i] for x, i in zip(sa, al))
         self.hi = tuple(x * u_max[i] for x, i in zip(sa, al))
         self._w = [1.0 + 2.0 * (1.0 / x - 1.0) for x in sa]             # eq. 22-23
-        self._cols = [layout.cols[i] for i in al]
+        self._cols = aset.cols
         w_shared = weighting(W_v, wv_cond) if not isinstance(W_v, Weighting) else W_v
         self.W_v, self.Q = w_shared.W_v, w_shared.Q
         self._identity_W, self._wv_cond = w_shared.identity, w_shared.cond
         self._Q, self._absQ = w_shared.Q_lists, w_shared.absQ_lists
         self.epsilon = float(epsilon)
         self.dead = na < self.n
-        self.B_rows = tuple(tuple(layout.cols[i][r] for i in al) for r in range(3))
+        self.B_rows = aset.B_rows
         self.gauge = self._gauge_fn = None
         self.free_key = (0,) * na
         self.compiled = bool(compiled)
@@ -210,12 +237,11 @@ class FaultState:
             self.extent = 0.0
             self.off_rows = tuple(tuple(r) for r in np.eye(3).tolist())
             return
-        self._keys, self._index, self._keys_arr = _layout(na)[:3]
-        alive_mask = sum(1 << i for i in al)
-        self.rank = layout.rank[alive_mask]
+        lay = _layout(na)
+        self._keys, self._index, self._keys_arr = lay[:3]
+        self.rank = layout.rank[aset.mask]
         # The size of Phi (max row sum of |B| times the largest bound): the scale of a residual.
-        big = max(max(-x for x in self.lo), max(self.hi))
-        self.extent = max(sum(abs(x) for x in row) for row in self.B_rows) * big
+        self.extent = aset.row_sum * max(max(-x for x in self.lo), max(self.hi))
         # Conditioning: the healthy B passed (Layout, at construction); the fault weights scale
         # columns by w_i^-1/2, which multiplies a set's condition by at most sqrt(w_max/w_min).
         # Only when that bound passes COND_MAX is the exact (SVD) check needed; it may refuse.
@@ -226,7 +252,7 @@ class FaultState:
         # Every free set's maps with the state (closed_form.batch_sets, NumPy element-wise, the
         # same bits as the scalar closed form), so that a pattern met for the first time costs
         # only its own rows (pattern_rows). Outside Phi a W_v other than I has maps of its own.
-        self._free_id = _layout(na)[3].tolist()
+        self._free_id = lay[5]
         self._set_maps = {}
         # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
         # the set is first met (listing all 2^n at build would cost a fault estimate more).
@@ -234,17 +260,19 @@ class FaultState:
             layout, al, self._w,
             [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
              for plain in ((True,) if self._identity_W else (True, False))],
-            _layout(na)[4], REL)
+            lay[4], REL)
         rows = []
-        for (b0, b1, b2), w, lo, hi in zip(self._cols, self._w, self.lo, self.hi):
-            rows += (b0, b1, b2, abs(b0), abs(b1), abs(b2), w, lo, hi)
+        for col, w, lo, hi in zip(aset.col_rows, self._w, self.lo, self.hi):
+            rows += col
+            rows += (w, lo, hi)
         self._state_rows = tuple(rows)
         self._rows_fn = codegen.compiled('rows', na) if compiled else _rows_plain
         # Steps 1-2 (eq. 13): the all-free pattern's closed form is the weighted pseudoinverse.
-        if self.rank == 3 and self._maps_of(True, (1 << na) - 1) is not None:
+        entry = self._maps_of(True, (1 << na) - 1) if self.rank == 3 else None
+        if entry is not None:
             c = self.coefficients(self.free_key, True)
             P = [c[j * ROW:j * ROW + 3] for j in range(na)]
-            rel = self._rel(alive_mask, na, True)
+            rel = entry[1]                              # _rel of the set, from the batch
         else:
             C_in = self.batch_side(True)[0]
             P = C_in[self._index[self.free_key], :, 0:3].tolist()
@@ -356,7 +384,7 @@ class FaultState:
             return self._svd
         na = len(self.alive)
         Ba, w = self.B_alive, self.w_alive
-        keys, index, Kk, free_id, masks = _layout(na)
+        keys, index, Kk, free_id, masks = _layout(na)[:5]
         isw = 1.0 / np.sqrt(w)
         A = Ba[None, :, :] * (masks * isw)[:, None, :]              # (S, 3, na): B_F W^-1/2
         U, sv, Vt = np.linalg.svd(A)
@@ -381,7 +409,7 @@ class FaultState:
         """Return (C, residual maps, P, rel of the all-free set) for stage-1 weighting W_v."""
         Ba, w = self.B_alive, self.w_alive
         lo, hi = np.array(self.lo), np.array(self.hi)
-        keys, index, Kk, free_id, masks = _layout(len(self.alive))
+        keys, index, Kk, free_id, masks = _layout(len(self.alive))[:5]
         A, pA, rank, full, cond, isw = svd
         Q = W_v.T @ W_v
         if not np.array_equal(W_v, np.eye(3)):  # noqa: SIM108
@@ -440,18 +468,19 @@ class FaultState:
         rows = []
         mid = [(a + b) * 0.5 for a, b in zip(self.lo, self.hi)]
         half = [(b - a) * 0.5 for a, b in zip(self.lo, self.hi)]
-        for nrm, pa, _ in facets[0]:
-            h = shift = 0.0
-            for p, m, r in zip(pa, mid, half):
-                h += abs(p) * r
-                shift += p * m
-            rows += [nrm[0], nrm[1], nrm[2], 1.0 / (h + shift), 1.0 / (h - shift)]
-        # Facet +-(f + 1)'s value n . tau / offset as (n, signed 1 / offset), for warm_step.
+        # Facet +-f's value n . tau / offset as (n, signed 1 / offset), for warm_step.
         self._facet_rows = fr = {}
-        for f in range(len(rows) // 5):
-            n0, n1, n2, kp, km = rows[5 * f:5 * f + 5]
-            fr[f + 1] = (n0, n1, n2, kp)
-            fr[-(f + 1)] = (n0, n1, n2, -km)
+        f = 0
+        for (n0, n1, n2), pa, apa, _ in facets[0]:
+            h = shift = 0.0
+            for p, a, m, r in zip(pa, apa, mid, half):
+                h += a * r
+                shift += p * m
+            kp, km = 1.0 / (h + shift), 1.0 / (h - shift)
+            rows += (n0, n1, n2, kp, km)
+            f += 1
+            fr[f] = (n0, n1, n2, kp)
+            fr[-f] = (n0, n1, n2, -km)
         nf = na * (na - 1) // 2
         rows += [0.0] * (5 * nf - len(rows))
         self._gauge_c = gc = tuple(rows)
