@@ -367,18 +367,18 @@ class _Tables:
     before it.
     """
 
-    __slots__ = ('na', 'S', 'F', 'FT', 'FTf', 'short', 'rank_ok', 'cond1', 'condx', 'kx', 'extra',
-                 'fill_max', 'fill_min', 'BB', 'X3', 'aBp', 'aBg', 'absQ', 'LS', 'slot',
-                 'CD', 'KK', 'LS0')
+    __slots__ = ('sides', 'na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx',
+                 'extra', 'fills', 'BBF', 'X3', 'aBF', 'aBg', 'absQ', 'LS', 'slot', 'CD', 'KK',
+                 'LS0')
 
 
 def _tables(layout, alive, sides, masks):
-    """Return the ``_Tables`` of an alive set and the sides of ``batch_sets`` (cached)."""
-    key = (tuple(alive), tuple((plain, kx) for plain, _, _, kx in sides))
-    t = layout.set_tables.get(key)
-    if t is not None:
+    """Return the ``_Tables`` of an alive set (a tuple) and ``sides`` (cached per layout)."""
+    t = layout.set_tables.get(alive)
+    if t is not None and t.sides is sides:
         return t
     t = _Tables()
+    t.sides = sides
     na, S = len(alive), masks.shape[0]
     t.na, t.S = na, S
     F = masks.astype(bool)                                            # (S, na)
@@ -389,20 +389,20 @@ def _tables(layout, alive, sides, masks):
     cond = np.array(layout.cond)[gmask]
     empty = nfree == 0
     t.F, t.FT, t.short, t.rank_ok = F, np.ascontiguousarray(F.T), short, rank_ok
-    t.FTf = t.FT.astype(float)
+    FTf = t.FT.astype(float)
     # cond_bound is 1 for the empty set: its weights' max and min taken as 1, its cond as 1.
-    t.fill_max = np.where(empty, 1.0, 0.0)[:, None]
-    t.fill_min = np.where(empty, 1.0, np.inf)[:, None]
+    t.fills = np.array([np.where(empty, 1.0, 0.0), np.where(empty, 1.0, np.inf)])[:, :, None]
     t.cond1 = np.where(empty, 1.0, cond)
     t.kx = np.array([side[3] for side in sides])[:, None]              # (sides, 1)
     t.extra = bool((t.kx != 1.0).any())
     t.condx = cond * t.kx
     Bc = np.array([layout.cols[i] for i in alive])                    # (na, 3)
     aB = np.abs(Bc)
-    t.BB = Bc[:, _PAIRS[0]] * Bc[:, _PAIRS[1]]                        # b_jr b_jc, (na, 6)
+    # b_jr b_jc, times 1 (j free) or 0: the same product, or +-0.0. (na, 6, S)
+    t.BBF = (Bc[:, _PAIRS[0]] * Bc[:, _PAIRS[1]])[:, :, None] * FTf[:, None, :]
     # _vecmat's x of b^T Mi, b^T (-Mi) and |b|^T |Mi|, by row r: (3, na, 3, 1, 1).
     t.X3 = np.stack([Bc.T, Bc.T, aB.T], axis=2)[:, :, :, None, None]
-    t.aBp = aB[:, :, None, None]                                      # (na, 3, 1, 1)
+    t.aBF = aB[:, :, None, None] * FTf[:, None, None, :]              # (na, 3, 1, S)
     t.aBg = aB.T[:, :, None, None]                                    # (3, na, 1, 1)
     t.absQ = [(k, np.array(side[2])[:, :, None, None]) for k, side in enumerate(sides)
               if side[2] is not IDENTITY]
@@ -438,15 +438,16 @@ def _tables(layout, alive, sides, masks):
         t.KK[k, :, 0, 1] = Kag[g[:, None], gs].transpose(1, 2, 0)
         # Each slot's weight: its thruster's, or w = 0 (index na) when missing.
         t.slot = np.where(has, local[np.where(gslot >= 0, gslot, 0)], na).T.copy()
-    layout.set_tables[key] = t
+    layout.set_tables[alive] = t
     return t
 
 
 def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
 
-    ``alive`` the alive thrusters (columns of ``layout``), ``w`` their weights (a list),
-    ``sides`` a sequence of (plain, Q, absQ, kappa_extra): whether the stage-1 weighting is
+    ``alive`` the alive thrusters (a tuple of columns of ``layout``), ``w`` their weights (a
+    list), ``sides`` a tuple of (plain, Q, absQ, kappa_extra) (the same object for every
+    state of ``layout``: what is derived from it is cached): whether the stage-1 weighting is
     the identity, the weighting and its magnitude (``IDENTITY`` inside Phi), and the factor
     the conditioning of a set short of R^3 takes from W_v (1 inside Phi); ``masks`` the free
     sets (solver._layout), ``rel_factor`` REL.
@@ -464,9 +465,8 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     wv0 = np.array(w + [0.0])
     wv = wv0[:na]
     # cond_bound of every set: its own weights enter through sqrt(w_max / w_min).
-    wmax = np.where(t.F, wv, t.fill_max).max(axis=1)
-    wmin = np.where(t.F, wv, t.fill_min).min(axis=1)
-    kappa0 = t.cond1 * np.sqrt(wmax / wmin)
+    ws = np.where(t.F, wv, t.fills)                                   # (2, S, na)
+    kappa0 = t.cond1 * np.sqrt(ws[0].max(axis=1) / ws[1].min(axis=1))
     kappa = np.where(t.short, kappa0 * t.kx, kappa0) if t.extra else kappa0
     ok = t.rank_ok & (kappa <= PY_COND_MAX)
     kr = np.maximum(1.0, np.where(t.short, t.condx, kappa0))
@@ -475,7 +475,7 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     # junk and not taken). m00, m01, m02, m11, m12, m22: sum over the free j of
     # b_jr b_jc / w_j, in j's order, from 0.0 (no -0.0 survives).
     # (A term of a thruster not in the set is +-0.0, which changes no sum from 0.0.)
-    terms = (t.BB * (1.0 / wv)[:, None])[:, :, None] * t.FTf[:, None, :]   # (na, 6, S)
+    terms = t.BBF * (1.0 / wv)[:, None, None]                         # (na, 6, S)
     m = terms[0] + 0.0                                                # (6, S)
     for j in range(1, na):
         m += terms[j]
@@ -499,13 +499,16 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
         np.abs(Mi[0], out=Mi[2])
         # _vecmat rows b_j^T Mi (K_j before / w_j), b_i^T (-Mi) (M_i) and |b_i|^T |Mi| (Ma_i).
         p = t.X3 * Mi.reshape(3, 3, 3, S).transpose(1, 0, 2, 3)[:, None]  # (3, na, 3, 3, S)
-        v = p[0] + p[1]
-        np.add(v[:, 1:], p[2][:, 1:], out=RS[:, :, 1])
-        np.divide(v[:, 0] + p[2][:, 0], wv[:, None, None], out=RF[:, 0, 0])
+        # Summed into RS's Ga slot (filled below), M and Ma slots.
+        V = RS[0].reshape(na, 4, 3, S)[:, 1:]
+        np.add(p[0] + p[1], p[2], out=V)
+        np.divide(V[:, 0], wv[:, None, None], out=RF[:, 0, 0])
         np.abs(RF[:, 0, 0], out=RF[:, 0, 1])
+        if ns > 1:
+            RS[1:, :, 1] = RS[0, :, 1]
         # |Q| (|B_F| |K| + I) (_residual_magnitude): |K_j| of the free j added to I in j's
         # order (+0.0 for the others, which changes no sum of magnitudes from I).
-        parts = t.aBp * (RF[:, 0, 1] * t.FTf[:, None, :])[:, None]   # (na, 3, 3, S)
+        parts = t.aBF * RF[:, 0, 1][:, None]                          # (na, 3, 3, S)
         QB = np.empty((ns, 3, 3, S))
         np.add(_EYE3, parts[0], out=QB[0])
         for j in range(1, na):

@@ -90,7 +90,7 @@ _LAYOUTS = {}
 class Weighting:
     """W_v and what the certificate derives from it (shared by an allocator's fault states)."""
 
-    __slots__ = ('W_v', 'Q', 'identity', 'cond', 'Q_lists', 'absQ_lists')
+    __slots__ = ('W_v', 'Q', 'identity', 'cond', 'Q_lists', 'absQ_lists', 'sides')
 
 
 def weighting(W_v, cond=None):
@@ -108,6 +108,10 @@ def weighting(W_v, cond=None):
     Ql = wt.Q.tolist()
     wt.Q_lists = {True: eye, False: Ql}
     wt.absQ_lists = {True: eye, False: [[abs(x) for x in r] for r in Ql]}
+    # closed_form.batch_sets' sides: inside Phi (W_v = I), and outside with W_v unless I.
+    wt.sides = tuple((plain, wt.Q_lists[plain], wt.absQ_lists[plain],
+                      1.0 if plain else wt.cond)
+                     for plain in ((True,) if wt.identity else (True, False)))
     return wt
 
 
@@ -256,11 +260,7 @@ class FaultState:
         self._set_maps = {}
         # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
         # the set is first met (listing all 2^n at build would cost a fault estimate more).
-        self._sets = batch_sets(
-            layout, al, self._w,
-            [(plain, self._Q[plain], self._absQ[plain], 1.0 if plain else self._wv_cond)
-             for plain in ((True,) if self._identity_W else (True, False))],
-            lay[4], REL)
+        self._sets = batch_sets(layout, self.alive, self._w, w_shared.sides, lay[4], REL)
         rows = []
         for col, w, lo, hi in zip(aset.col_rows, self._w, self.lo, self.hi):
             rows += col
