@@ -515,6 +515,43 @@ def test_batch_maps_give_the_scalar_rows_bit_for_bit(n):
     assert served > 6 * 3 ** (n - 1)
 
 
+def _assert_batch_is_scalar(state):
+    """Every pattern's rows from the state's batch equal python_rows bit for bit."""
+    served = 0
+    for inside in (True, False):
+        for key in state._keys:
+            want = state.python_rows(key, inside)
+            got = state._maps_of(inside or state._identity_W,
+                                 state._free_id[state._index[key]])
+            assert (got is not None) == (want is not None), (key, inside)
+            if want is not None:
+                served += 1
+                assert np.array_equal(_bits(state.coefficients(key, inside)), _bits(want)), \
+                    (key, inside)
+    return served
+
+
+@pytest.mark.parametrize('W_v', [None, [1.0, 0.3, 2.0]])
+def test_batch_maps_bit_for_bit_for_one_allocator_s_successive_fault_states(W_v):
+    """The paper's B (exact zeros, so -0.0 products) through many fault states of one allocator.
+
+    What the batch caches per alive set and W_v is shared by the states: each state, built
+    after others (and again after others), still gives python_rows' bits for every pattern.
+    """
+    rng = np.random.default_rng(229)
+    alloc = HybridAllocator(W_v=W_v)
+    states = [np.ones(4), [1.0, 0.5, 1.0, 1.0], [0.0, 1.0, 1.0, 1.0], [1.0, 0.0, 1.0, 1.0],
+              [1.0, 0.0, 0.0, 1.0]]
+    states += [rng.uniform(0.2, 1.0, 4) for _ in range(4)]
+    states += [np.r_[0.0, rng.uniform(0.2, 1.0, 3)], states[4]]
+    served = 0
+    for s in states + states[::-1]:
+        alloc._states.clear()
+        alloc.set_fault_bounds(s)
+        served += _assert_batch_is_scalar(alloc._state)
+    assert served > 2 * len(states) * 27
+
+
 def test_batch_maps_leave_dependent_free_sets_to_the_svd_batch():
     """Two parallel thrusters: a pair or triple holding both is the SVD batch's; still exact."""
     rng = np.random.default_rng(223)
