@@ -725,3 +725,31 @@ def test_warm_step_does_not_call_inside_a_tau_its_bound_slack_let_through():
     a, b = fast.allocate(tau), full.allocate(tau)
     assert b.region == 'outside'
     assert a.region == b.region and a.u.tolist() == b.u.tolist()
+
+
+@pytest.mark.parametrize('n', [4, 6])
+def test_gauge_offsets_are_the_general_formula_s_bits(n):
+    """The gauge rows (facet offsets about the centre of Phi) against their definition.
+
+    h = sum |p_k| (hi_k - lo_k) / 2 and shift = sum p_k (lo_k + hi_k) / 2 over the alive
+    thrusters in order; with symmetric bounds the build skips the shift (all +0.0): the same
+    bits as the general formula, and asymmetric bounds take it.
+    """
+    from hybrid_allocator_ros.allocation.solver import _facets
+    rng = np.random.default_rng(233 + n)
+    B, u_min = layout(n, rng)
+    for box in (None, u_min):
+        alloc = HybridAllocator(B=B, u_min=box)
+        for s in (np.ones(n), rng.uniform(0.2, 1.0, n), np.r_[0.0, rng.uniform(0.2, 1.0, n - 1)]):
+            alloc.set_fault_bounds(s)
+            st = alloc._state
+            want = []
+            for nrm, pa, _, _ in _facets(st.layout, st.alive)[0]:
+                h = shift = 0.0
+                for p, lo, hi in zip(pa, st.lo, st.hi):
+                    h += abs(p) * ((hi - lo) * 0.5)
+                    shift += p * ((lo + hi) * 0.5)
+                want += [*nrm, 1.0 / (h + shift), 1.0 / (h - shift)]
+            assert np.array_equal(_bits(st._gauge_c[:len(want)]), _bits(want))
+            # Asymmetric bounds: Phi's centre is off the origin, the offsets differ.
+            assert (box is None) == all(a == b for a, b in zip(want[3::5], want[4::5]))

@@ -468,14 +468,18 @@ class FaultState:
         rows = []
         mid = [(a + b) * 0.5 for a, b in zip(self.lo, self.hi)]
         half = [(b - a) * 0.5 for a, b in zip(self.lo, self.hi)]
+        # Symmetric bounds (mid all 0.0): every shift is a sum of +-0.0 from 0.0, so +0.0.
+        centred = not any(mid)
         # Facet +-f's value n . tau / offset as (n, signed 1 / offset), for warm_step.
         self._facet_rows = fr = {}
         f = 0
         for (n0, n1, n2), pa, apa, _ in facets[0]:
             h = shift = 0.0
-            for p, a, m, r in zip(pa, apa, mid, half):
+            for a, r in zip(apa, half):
                 h += a * r
-                shift += p * m
+            if not centred:
+                for p, m in zip(pa, mid):
+                    shift += p * m
             kp, km = 1.0 / (h + shift), 1.0 / (h - shift)
             rows += (n0, n1, n2, kp, km)
             f += 1
