@@ -54,7 +54,7 @@ class Layout:
         self.ls_cache = {}
         #: _ls_arrays per W_v side: the same, stacked for the batch.
         self.ls_arrays = {}
-        #: batch_sets' _tables per (alive set, W_v sides).
+        #: batch_sets' _tables per alive set (for the allocator's one W_v).
         self.set_tables = {}
         #: solver._facets and solver._alive_set per alive set.
         self.facets = {}
@@ -308,8 +308,9 @@ def cond_bound(layout, mask, w_of):
 # the maps are the same bits as the scalar code gives one set at a time (tested), on every CPU.
 # A fault estimate's cost is the number of NumPy calls (~1 us each at these sizes), so arrays
 # hold the free sets on their last, contiguous axis (one long inner loop per call), operations
-# of the same kind are stacked into one call, results go straight into the state's maps
-# (``out=``, ``where=``), and what depends only on the alive set and W_v is in ``_tables``.
+# of the same kind are stacked into one call, results are written in place (``out=``) and
+# selected once with np.where (a masked ufunc, ``where=``, costs ~7 times as much per
+# element), and what depends only on the alive set and W_v is in ``_tables``.
 
 def _ls_arrays(layout, plain, Q, absQ):
     """``ls_set_maps`` of every independent set of at most two columns, as arrays (cached).
@@ -436,7 +437,8 @@ def _tables(layout, alive, sides, masks):
         gs = np.where(has, gslot, 0)
         t.KK[k, :, 0, 0] = Kg[g[:, None], gs].transpose(1, 2, 0)      # (2, 3, S)
         t.KK[k, :, 0, 1] = Kag[g[:, None], gs].transpose(1, 2, 0)
-        # Each slot's weight: its thruster's, or w = 0 (index na) when missing.
+        # Each slot's weight: its thruster's, or w = 0 (index na) when missing (every side's
+        # sets and slots are the same).
         t.slot = np.where(has, local[np.where(gslot >= 0, gslot, 0)], na).T.copy()
     layout.set_tables[alive] = t
     return t
@@ -486,12 +488,12 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     d = m[:3] * adj[0::3]
     Mi = np.empty((3, 9, S))                                          # Mi, -Mi, |Mi|
     ns = len(sides)
-    # The rows by thruster, group (KG and M) and row or magnitude, as the flat maps hold them:
-    # a rank-3 set's free thrusters (RF: K, |K|; 0, 0), saturated ones per side (RS: 0, Ga;
-    # M, Ma)
+    # Three candidates for every (side, thruster, set), laid out as the flat maps are (group
+    # KG or M, row or magnitude, 3): a rank-3 set's free thruster (RF: K, |K|; 0, 0), its
+    # saturated one (RS: 0, Ga; M, Ma) and a short set's (SR: ls_set_maps' K or G and its
+    # magnitude; the multiplier rows m, ma).
     RF = np.zeros((na, 2, 2, 3, S))
     RS = np.zeros((ns, na, 2, 2, 3, S))
-    # and a short set's (SR: ls_set_maps' K or G and magnitude; the multipliers m, ma).
     SR = t.LS0.copy()
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
         np.multiply(adj, 1.0 / (d[0] + d[1] + d[2]), out=Mi[0])
@@ -499,7 +501,8 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
         np.abs(Mi[0], out=Mi[2])
         # _vecmat rows b_j^T Mi (K_j before / w_j), b_i^T (-Mi) (M_i) and |b_i|^T |Mi| (Ma_i).
         p = t.X3 * Mi.reshape(3, 3, 3, S).transpose(1, 0, 2, 3)[:, None]  # (3, na, 3, 3, S)
-        # Summed into RS's Ga slot (filled below), M and Ma slots.
+        # Summed in place: b_j^T Mi into RS's Ga slot (K_j is taken from it before Ga is
+        # written there), M_i and Ma_i into theirs.
         V = RS[0].reshape(na, 4, 3, S)[:, 1:]
         np.add(p[0] + p[1], p[2], out=V)
         np.divide(V[:, 0], wv[:, None, None], out=RF[:, 0, 0])
