@@ -447,8 +447,8 @@ def _tables(layout, alive, sides, masks):
 def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
 
-    ``alive`` the alive thrusters (a tuple of columns of ``layout``), ``w`` their weights (a
-    list), ``sides`` a tuple of (plain, Q, absQ, kappa_extra) (the same object for every
+    ``alive`` the alive thrusters (a tuple of columns of ``layout``), ``w`` their weights,
+    ``sides`` a tuple of (plain, Q, absQ, kappa_extra) (the same object for every
     state of ``layout``: what is derived from it is cached): whether the stage-1 weighting is
     the identity, the weighting and its magnitude (``IDENTITY`` inside Phi), and the factor
     the conditioning of a set short of R^3 takes from W_v (1 inside Phi); ``masks`` the free
@@ -464,7 +464,7 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """
     t = _tables(layout, alive, sides, masks)
     na, S = t.na, t.S
-    wv0 = np.array(w + [0.0])
+    wv0 = np.array([*w, 0.0])                           # index na: a missing slot, w = 0
     wv = wv0[:na]
     # cond_bound of every set: its own weights enter through sqrt(w_max / w_min).
     ws = np.where(t.F, wv, t.fills)                                   # (2, S, na)
