@@ -339,6 +339,27 @@ def test_generated_rules_equal_their_plain_form_for_every_pattern(n):
         assert codegen.compiled(kind, size).source.startswith('# ')
 
 
+@pytest.mark.parametrize('n', [3, 4, 5, 6])
+def test_generated_reaches_equals_its_plain_form_and_the_exact_residual(n):
+    # 'reaches' says whether B u = tau within cut; the reference is the exact residual in
+    # rationals, with tau off B u by half or twice the cut in one row.
+    from fractions import Fraction
+    rng = np.random.default_rng(67 + n)
+    fn = codegen.compiled('reaches', n)
+    assert fn.source.startswith('# does u reproduce tau')
+    for _ in range(300):
+        rows = rng.uniform(-1.0, 1.0, (3, n))
+        u = rng.uniform(-1.0, 1.0, n).tolist()
+        cut = float(10.0 ** rng.uniform(-12, -6))
+        tau = [float(sum(Fraction(b) * Fraction(x) for b, x in zip(row, u))) for row in rows]
+        r = int(rng.integers(3))
+        tau[r] += float(rng.choice([-1.0, 1.0]) * rng.choice([0.5, 2.0]) * cut)
+        c = tuple(rows.ravel().tolist())
+        exact = all(abs(sum(Fraction(b) * Fraction(x) for b, x in zip(row, u)) - Fraction(t))
+                    <= Fraction(cut) for row, t in zip(rows.tolist(), tau))
+        assert fn(u, *tau, cut, c) == codegen.reaches_plain(u, *tau, cut, c) == exact
+
+
 def test_plain_and_compiled_allocators_agree():
     rng = np.random.default_rng(61)
     B, u_min = layout(5, rng)

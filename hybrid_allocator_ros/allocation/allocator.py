@@ -12,7 +12,7 @@ from . import codegen
 from .closed_form import Layout
 from .geometry import attainable_volume, check_box, DEAD_BOUND, DEFAULT_B
 from .output import OutputStage
-from .solver import FaultState, RANK_CUT, REL, TOL_GAUGE, weighting
+from .solver import CUT, FaultState, RANK_CUT, TOL_GAUGE, weighting
 
 #: Out-of-range approximations for tau outside Phi (section 3.2).
 MODES = ('least_squares', 'truncation', 'scaling')
@@ -378,7 +378,7 @@ class HybridAllocator:
                                                              tried)
             if inside is None:
                 inside = not st.off_range(t0, t1, t2, tn) and \
-                    _residual(st.B_rows, ua, t0, t1, t2) <= 1e3 * REL * (tn + st.extent)
+                    _residual(st.B_rows, ua, t0, t1, t2) <= CUT * (tn + st.extent)
             region = ('outside' if not inside else
                       'pseudoinverse' if key == st.free_key else 'fixed_point')
         if self.warm_start:

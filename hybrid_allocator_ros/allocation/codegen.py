@@ -32,7 +32,7 @@ _CACHE = {}
 
 
 def compiled(kind, n):
-    """Return the generated function ``kind`` ('step', 'pseudoinverse', 'gauge', 'rows').
+    """Return the generated function ``kind`` ('step', 'pseudoinverse', 'gauge', 'rows', 'reaches').
 
     ``n`` is the number of alive thrusters; for 'gauge', of facet normals (padded: a zero row
     never wins).
@@ -180,6 +180,27 @@ def rows_source(n):
     return '\n'.join(lines) + '\n'
 
 
+def reaches_source(n):
+    """Source of reaches(u, t0, t1, t2, cut, c) -> whether |B u - tau|_inf <= cut.
+
+    ``c`` holds B's three rows over the alive thrusters (n each). Each row's product is
+    summed left to right, as ``reaches_plain`` sums it. Runs on every certified call inside
+    Phi (solver.FaultState.warm_step), where a loop over the thrusters cost twice this.
+    """
+    lines = [f'# does u reproduce tau (B u = tau within cut), {n} alive thrusters',
+             'def reaches(u, t0, t1, t2, cut, c):',
+             f'    {", ".join(_names("u", n))}, = u']
+    cs = []
+    for r in range(3):
+        cs += [f'b{r}_{i}' for i in range(n)]
+    lines.append(f'    {", ".join(cs)}, = c')
+    for r in range(3):
+        terms = ' + '.join(f'b{r}_{i} * u{i}' for i in range(n))
+        lines += [f'    d = {terms} - t{r}', '    if d > cut or d < -cut:', '        return False']
+    lines.append('    return True')
+    return '\n'.join(lines) + '\n'
+
+
 def pseudoinverse_source(n):
     """Source of pseudoinverse(t0, t1, t2, tn, c) -> (u clipped, feasible, pattern).
 
@@ -244,7 +265,7 @@ def gauge_source(nf):
 
 
 SOURCES = {'step': step_source, 'pseudoinverse': pseudoinverse_source, 'gauge': gauge_source,
-           'rows': rows_source}
+           'rows': rows_source, 'reaches': reaches_source}
 # setpoints_source has its own entry point (setpoints): its constants are per output stage.
 
 
@@ -296,6 +317,18 @@ def pseudoinverse_plain(t0, t1, t2, tn, c):
     return np.clip(x, lo, hi).tolist(), ok, key
 
 
+def reaches_plain(u, t0, t1, t2, cut, c):
+    """Plain form of the generated ``reaches``: whether max_r |(B u)_r - tau_r| <= cut."""
+    n = len(u)
+    for r, t in enumerate((t0, t1, t2)):
+        d = 0.0
+        for b, x in zip(c[r * n:(r + 1) * n], u):
+            d += b * x
+        if abs(d - t) > cut:
+            return False
+    return True
+
+
 def gauge_plain(t0, t1, t2, c):
     """Plain form of the generated ``gauge``: (g, f) of tau (first maximum, as generated)."""
     c = np.asarray(c, dtype=float).reshape(-1, 5)
@@ -329,4 +362,5 @@ def setpoints_plain(u, directions, fwd, rev, inv_p, fs, signs):
     return out
 
 
-PLAIN = {'step': step_plain, 'pseudoinverse': pseudoinverse_plain, 'gauge': gauge_plain}
+PLAIN = {'step': step_plain, 'pseudoinverse': pseudoinverse_plain, 'gauge': gauge_plain,
+         'reaches': reaches_plain}

@@ -70,6 +70,10 @@ from .geometry import DEAD_BOUND
 #: magnitude of the terms summed, kappa the condition number of its free set's least-squares
 #: matrix (the coefficients' own relative error is ~ kappa * eps); 64 eps is the margin.
 REL = 64 * float(np.finfo(float).eps)
+
+#: A residual |B u - tau|_inf up to CUT * (|tau|_inf + extent of Phi) is round-off: u
+#: reproduces tau. Also the scale of residual ties in the exhaustive step and of range(B).
+CUT = 1e3 * REL
 #: Largest condition number sigma_max / sigma_min of any set of free columns (scaled by
 #: W^-1/2) accepted as independent; past it a pattern's closed form loses more than REL.
 COND_MAX = 1e5
@@ -261,6 +265,8 @@ class FaultState:
         self._pinv_fn = codegen.compiled('pseudoinverse', na) if compiled else \
             codegen.pseudoinverse_plain
         self._step_fn = codegen.compiled('step', na) if compiled else codegen.step_plain
+        self._reaches_fn = codegen.compiled('reaches', na) if compiled else codegen.reaches_plain
+        self._reaches_c = tuple(x for row in self.B_rows for x in row)
         # Outside range(B) means outside Phi: orthonormal normals of range(B) when B lost rank.
         if self.rank < 3:
             U_svd = np.linalg.svd(np.array(self.B_rows))[0]
@@ -533,7 +539,7 @@ class FaultState:
 
     def off_range(self, t0, t1, t2, tn):
         """Return True when tau is off range(B) (B lost rank), beyond round-off."""
-        return any(abs(a * t0 + b * t1 + c * t2) > 1e3 * REL * tn for a, b, c in self.off_rows)
+        return any(abs(a * t0 + b * t1 + c * t2) > CUT * tn for a, b, c in self.off_rows)
 
     def expand(self, ua):
         """Return the full n-vector: dead thrusters get exactly 0."""
@@ -628,29 +634,21 @@ class FaultState:
             nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, False))
             return (nxt, out, False) if nxt.__class__ is list else (None, out, 'outer')
         patterns = self._patterns_in
+        # Inside, the certified u must also reproduce tau (codegen 'reaches'): a certificate
+        # lets a free thruster past its bound by its round-off allowance (then clipped), which
+        # with a spanning free set can be a tau outside Phi by more than TOL_NEAR; only a u
+        # in the box with B u = tau puts tau in Phi. Written out: the common call inside Phi.
+        spans = self._spans
         out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
         if out.__class__ is list:
-            return (out, key, True) if self._spanning(key) and \
-                self._reaches(out, t0, t1, t2, tn) else (None, None, None)
+            return (out, key, True) if (spans.get(key) or self._spanning(key)) and \
+                self._reaches_fn(out, t0, t1, t2, CUT * (tn + self.extent),
+                                 self._reaches_c) else (None, None, None)
         nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, True))
-        if nxt.__class__ is list and self._spanning(out) and self._reaches(nxt, t0, t1, t2, tn):
+        if nxt.__class__ is list and (spans.get(out) or self._spanning(out)) and \
+                self._reaches_fn(nxt, t0, t1, t2, CUT * (tn + self.extent), self._reaches_c):
             return nxt, out, True
         return None, out, 'inner'
-
-    def _reaches(self, u, t0, t1, t2, tn):
-        """Return whether B u = tau to round-off: the certified u was not clipped to a bound.
-
-        A certificate lets a free thruster past its bound by its round-off allowance (then
-        clipped), which with a free set of rank 3 can be a tau outside Phi by more than
-        TOL_NEAR; only a u in the box that reproduces tau puts tau in Phi.
-        """
-        (r0, r1, r2), cut = self.B_rows, 1e3 * REL * (tn + self.extent)
-        a = b = c = 0.0
-        for x, y, z, v in zip(r0, r1, r2, u):
-            a += x * v
-            b += y * v
-            c += z * v
-        return abs(a - t0) <= cut and abs(b - t1) <= cut and abs(c - t2) <= cut
 
     def _spanning(self, key):
         """Return whether pattern ``key``'s free set spans R^3 (cached)."""
@@ -774,7 +772,7 @@ class FaultState:
             ok = ~(free & ((X > C[..., 13] + slack) | (X < C[..., 12] - slack)))
             cand = np.flatnonzero(ok.all(axis=1))
         best = res[cand].min()
-        cand = cand[res[cand] <= best + 1e3 * REL * (tn + self.extent)]
+        cand = cand[res[cand] <= best + CUT * (tn + self.extent)]
         k = int(cand[np.argmin(cost[cand])])
         return U[k].tolist(), self._keys[k]
 
