@@ -570,7 +570,7 @@ def test_warm_step_gives_what_the_full_path_gives(n):
                                  np.sin(0.3 * k + 2.0)], axis=1)
     fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
-    full._state.warm_step = lambda *args: (None, None, None)
+    full._state.warm_step = lambda *args: (None, None, None, None)
     shortcut = 0
     for tau in taus:
         st = fast._state
@@ -703,7 +703,7 @@ def test_warm_step_does_not_call_inside_a_tau_its_bound_slack_let_through():
     tau = [-207.28672643951813, 6.563553812238308, 45.940073068084445]
     fast = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
     full = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
-    full._state.warm_step = lambda *args: (None, None, None)
+    full._state.warm_step = lambda *args: (None, None, None, None)
     for alloc in (fast, full):
         alloc.allocate(before)
     a, b = fast.allocate(tau), full.allocate(tau)

@@ -346,9 +346,10 @@ class HybridAllocator:
         warm = self._warm
         tried = None
         if warm is not None and not self._approximate and st.gauge:
-            ua, key, inside = st.warm_step(t0, t1, t2, tn, warm)
+            ua, key, inside, c = st.warm_step(t0, t1, t2, tn, warm)
             if ua is not None:
-                self._warm = (ua, key, warm[2], warm[3])
+                # A pattern certified inside spans R^3 (warm_step checked it).
+                self._warm = (ua, key, warm[2], warm[3], c, inside or None)
                 u = st.expand(ua) if st.dead else ua
                 return AllocationResult(
                     u, self._setpoints(*u), 0,
@@ -382,8 +383,9 @@ class HybridAllocator:
             region = ('outside' if not inside else
                       'pseudoinverse' if key == st.free_key else 'fixed_point')
         if self.warm_start:
-            # The rows side (outer: W_v rows, with the facet that proves it) for warm_step.
-            self._warm = None if key is None else (ua, key, not inner, f)
+            # The rows side (outer: W_v rows, with the facet that proves it) for warm_step;
+            # its rows and whether its free set spans are looked up there (solver.warm_step).
+            self._warm = None if key is None else (ua, key, not inner, f, None, None)
         u = st.expand(ua) if st.dead else ua
         return AllocationResult(u, self._setpoints(*u), iterations, region, self._B_rows)
 

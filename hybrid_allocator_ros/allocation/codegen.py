@@ -32,7 +32,7 @@ _CACHE = {}
 
 
 def compiled(kind, n):
-    """Return the generated function ``kind`` ('step', 'pseudoinverse', 'gauge', 'rows', 'reaches').
+    """Return the generated function ``kind`` (a key of ``SOURCES``).
 
     ``n`` is the number of alive thrusters; for 'gauge', of facet normals (padded: a zero row
     never wins).

@@ -606,49 +606,56 @@ class FaultState:
                             max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
-        """Certify the previous call's pattern, or the one it proposes: (u, key, inside), or more.
+        """Certify the previous call's pattern, or the one it proposes: (u, key, inside, c).
 
         The common call of a smooth command (warm start, rank 3, the least-squares mode): no
-        pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet). The
-        rows side needs no gauge either: outside Phi (``outer``: certified with the W_v rows)
-        one facet value beyond 1 + TOL_NEAR proves tau still clearly outside, since the gauge
-        is the largest facet value; inside, a certified pattern whose free set spans R^3 and
-        whose u (within the bounds) reproduces tau puts tau in Phi (to round-off). When the
-        warm pattern fails, the one its update proposes (the neighbour a smooth command moves
-        to) is certified next, with the same rows.
+        pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet, c,
+        spans): c the pattern's coefficient rows on its side (or None), spans True when its
+        free set is known to span R^3 (else None). The rows side needs no gauge either:
+        outside Phi (``outer``: certified with the W_v rows) one facet value beyond
+        1 + TOL_NEAR proves tau still clearly outside, since the gauge is the largest facet
+        value; inside, a certified pattern whose free set spans R^3 and whose u (within the
+        bounds) reproduces tau puts tau in Phi (to round-off). When the warm pattern fails, the
+        one its update proposes (the neighbour a smooth command moves to) is certified next,
+        with the same rows.
 
-        Returns (u, key, inside) when certified; else (None, proposal, side) for ``solve`` to
-        go on from (side 'outer': tau proven clearly outside; 'inner': the W_v = I rows'
-        proposal of the warm pattern), or (None, None, None).
+        Returns (u, key, inside, c) when certified (c: key's rows, for the next warm start);
+        else (None, proposal, side, None) for ``solve`` to go on from (side 'outer': tau proven
+        clearly outside; 'inner': the W_v = I rows' proposal of the warm pattern), or
+        (None, None, None, None).
         """
         key = warm[1]
         step = self._step_fn
         if warm[2]:
             n0, n1, n2, k = self._facet_rows[warm[3]]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
-                return None, None, None
+                return None, None, None, None
             patterns = self._patterns_out
-            out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, False))
+            c = warm[4] or patterns.get(key) or self.coefficients(key, False)
+            out = step(t0, t1, t2, tn, key, c)
             if out.__class__ is list:
-                return out, key, False
-            nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, False))
-            return (nxt, out, False) if nxt.__class__ is list else (None, out, 'outer')
+                return out, key, False, c
+            c = patterns.get(out) or self.coefficients(out, False)
+            nxt = step(t0, t1, t2, tn, out, c)
+            return (nxt, out, False, c) if nxt.__class__ is list else (None, out, 'outer', None)
         patterns = self._patterns_in
         # Inside, the certified u must also reproduce tau (codegen 'reaches'): a certificate
         # lets a free thruster past its bound by its round-off allowance (then clipped), which
         # with a spanning free set can be a tau outside Phi by more than TOL_NEAR; only a u
         # in the box with B u = tau puts tau in Phi. Written out: the common call inside Phi.
-        spans = self._spans
-        out = step(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
+        c = warm[4] or patterns.get(key) or self.coefficients(key, True)
+        out = step(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
-            return (out, key, True) if (spans.get(key) or self._spanning(key)) and \
-                self._reaches_fn(out, t0, t1, t2, CUT * (tn + self.extent),
-                                 self._reaches_c) else (None, None, None)
-        nxt = step(t0, t1, t2, tn, out, patterns.get(out) or self.coefficients(out, True))
-        if nxt.__class__ is list and (spans.get(out) or self._spanning(out)) and \
-                self._reaches_fn(nxt, t0, t1, t2, CUT * (tn + self.extent), self._reaches_c):
-            return nxt, out, True
-        return None, out, 'inner'
+            if (warm[5] or self._spanning(key)) and self._reaches_fn(
+                    out, t0, t1, t2, CUT * (tn + self.extent), self._reaches_c):
+                return out, key, True, c
+            return None, None, None, None
+        c = patterns.get(out) or self.coefficients(out, True)
+        nxt = step(t0, t1, t2, tn, out, c)
+        if nxt.__class__ is list and self._spanning(out) and self._reaches_fn(
+                nxt, t0, t1, t2, CUT * (tn + self.extent), self._reaches_c):
+            return nxt, out, True, c
+        return None, out, 'inner', None
 
     def _spanning(self, key):
         """Return whether pattern ``key``'s free set spans R^3 (cached)."""
