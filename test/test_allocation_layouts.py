@@ -643,8 +643,10 @@ def test_generated_setpoints_equal_their_plain_form(p):
         out = OutputStage(n, **kwargs)
         assert out.source.startswith('# step 4 output rule')
         us = rng.uniform(-1.2, 1.2, (2000, n))
-        us[:50] = 0.0
+        us[:50] = rng.choice([0.0, -0.0], (50, n))
         us[50:100] = rng.choice([-1.0, 1.0, 0.5, -0.5], (50, n))
+        us[100:150] = rng.choice([-1.0, 1.0], (50, n)) * rng.choice([1e-300, 5e-3, 4.9999e-3,
+                                                                     0.995, 1.2], (50, n))
         for u in us.tolist():
             assert out.setpoints(u) == codegen.setpoints_plain(u, *out.rule), u
 

@@ -70,18 +70,21 @@ def setpoints_source(directions, fwd, rev, inv_p, fs, signs):
     lines = [f'# step 4 output rule, {n} thrusters: direction, thrust curve, rounding, clamp',
              f'def setpoints({args}):']
     for i, (d, kf, kr) in enumerate(zip(directions, fwd, rev)):
-        pos = f'{fs * kf!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kf!r} * v) ** {inv_p!r}'
-        neg = f'{fs * kr!r} * v' if inv_p == 1.0 else f'{fs!r} * ({kr!r} * v) ** {inv_p!r}'
-        # d is +1 or -1: the product is exact, so it is written as a copy or a negation.
-        lines.append(f'    v = u{i}' if d == 1.0 else f'    v = -u{i}' if d == -1.0 else
-                     f'    v = {d!r} * u{i}')
-        lines.append('    if v >= 0.0:')
-        lines.append(f'        c{i} = int({pos} + 0.5)')
-        lines.append(f'        c{i} = {fs} if c{i} > {fs} else c{i}')
-        lines.append('    else:')
-        lines.append('        v = -v')
-        lines.append(f'        c{i} = -int({neg} + 0.5)')
-        lines.append(f'        c{i} = -{fs} if c{i} < -{fs} else c{i}')
+        if d not in (1.0, -1.0):
+            raise ValueError(f'a direction is +1 or -1, got {d!r}')   # output.OutputStage
+        # v = d * u is folded into the constants: (-K) * u is K * (-u) bit for bit, and
+        # v >= 0 is u >= 0 (d = +1) or u <= 0 (d = -1), -0.0 included.
+        kp, kn = d * kf, -d * kr
+        pos = f'{fs * kp!r} * u{i}' if inv_p == 1.0 else f'{fs!r} * ({kp!r} * u{i}) ** {inv_p!r}'
+        neg = f'{fs * kn!r} * u{i}' if inv_p == 1.0 else f'{fs!r} * ({kn!r} * u{i}) ** {inv_p!r}'
+        lines.append(f'    if u{i} {">=" if d == 1.0 else "<="} 0.0:')
+        lines += [f'        c{i} = int({pos} + 0.5)',
+                  f'        if c{i} > {fs}:',
+                  f'            c{i} = {fs}',
+                  '    else:',
+                  f'        c{i} = -int({neg} + 0.5)',
+                  f'        if c{i} < -{fs}:',
+                  f'            c{i} = -{fs}']
     out = [f'c{i}' if k > 0 else f'-c{i}' for i, k in enumerate(signs)]
     lines.append(f'    return [{", ".join(out)}]')
     return '\n'.join(lines) + '\n'
