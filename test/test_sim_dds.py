@@ -159,7 +159,8 @@ def test_ctrl_c_stops_every_node(tmp_path):
         children = [p for p in _marked_pids(marker) if p != proc.pid]
         assert len(children) >= 3
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 130
+        code = proc.wait(timeout=30)
+        assert code == 130, proc.stdout.read().decode(errors='replace')
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
