@@ -339,6 +339,27 @@ def test_generated_rules_equal_their_plain_form_for_every_pattern(n):
         assert codegen.compiled(kind, size).source.startswith('# ')
 
 
+@pytest.mark.parametrize('n', [3, 4, 5, 6])
+def test_generated_reaches_equals_its_plain_form_and_the_exact_residual(n):
+    # 'reaches' says whether B u = tau within cut; the reference is the exact residual in
+    # rationals, with tau off B u by half or twice the cut in one row.
+    from fractions import Fraction
+    rng = np.random.default_rng(67 + n)
+    fn = codegen.compiled('reaches', n)
+    assert fn.source.startswith('# does u reproduce tau')
+    for _ in range(300):
+        rows = rng.uniform(-1.0, 1.0, (3, n))
+        u = rng.uniform(-1.0, 1.0, n).tolist()
+        cut = float(10.0 ** rng.uniform(-12, -6))
+        tau = [float(sum(Fraction(b) * Fraction(x) for b, x in zip(row, u))) for row in rows]
+        r = int(rng.integers(3))
+        tau[r] += float(rng.choice([-1.0, 1.0]) * rng.choice([0.5, 2.0]) * cut)
+        c = tuple(rows.ravel().tolist())
+        exact = all(abs(sum(Fraction(b) * Fraction(x) for b, x in zip(row, u)) - Fraction(t))
+                    <= Fraction(cut) for row, t in zip(rows.tolist(), tau))
+        assert fn(u, *tau, cut, c) == codegen.reaches_plain(u, *tau, cut, c) == exact
+
+
 def test_plain_and_compiled_allocators_agree():
     rng = np.random.default_rng(61)
     B, u_min = layout(5, rng)
@@ -586,7 +607,7 @@ def test_warm_step_gives_what_the_full_path_gives(n):
                                  np.sin(0.3 * k + 2.0)], axis=1)
     fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
-    full._state.warm_step = lambda *args: (None, None, None)
+    full._state.warm_step = lambda *args: (None, None, None, None)
     shortcut = 0
     for tau in taus:
         st = fast._state
@@ -659,8 +680,10 @@ def test_generated_setpoints_equal_their_plain_form(p):
         out = OutputStage(n, **kwargs)
         assert out.source.startswith('# step 4 output rule')
         us = rng.uniform(-1.2, 1.2, (2000, n))
-        us[:50] = 0.0
+        us[:50] = rng.choice([0.0, -0.0], (50, n))
         us[50:100] = rng.choice([-1.0, 1.0, 0.5, -0.5], (50, n))
+        us[100:150] = rng.choice([-1.0, 1.0], (50, n)) * rng.choice([1e-300, 5e-3, 4.9999e-3,
+                                                                     0.995, 1.2], (50, n))
         for u in us.tolist():
             assert out.setpoints(u) == codegen.setpoints_plain(u, *out.rule), u
 
@@ -719,7 +742,7 @@ def test_warm_step_does_not_call_inside_a_tau_its_bound_slack_let_through():
     tau = [-207.28672643951813, 6.563553812238308, 45.940073068084445]
     fast = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
     full = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
-    full._state.warm_step = lambda *args: (None, None, None)
+    full._state.warm_step = lambda *args: (None, None, None, None)
     for alloc in (fast, full):
         alloc.allocate(before)
     a, b = fast.allocate(tau), full.allocate(tau)
