@@ -7,8 +7,17 @@ Benchmark replay_bag: lock-step throughput through the real node, memory on long
 In one run, on bags generated into a temporary directory (10 ms apart, a fault message every
 10,000 wrenches):
 
-1. baseline: read the bag (reader.open_input_bag, as replay_bag reads it), decode and publish
-   every wrench over DDS (rclpy, raw CDR), no node and no waiting: reading and publishing alone;
+1. two baselines, reading and publishing alone (decode and publish every wrench over DDS,
+   rclpy, raw CDR, no node, no subscriber, no waiting), differing only in the reader:
+
+   - ``baseline read+publish (our reader)``: reader.open_input_bag, as replay_bag reads today;
+   - ``issue-11 baseline (rosbags reader)``: rosbags' Reader (bagio.open_reader / stream),
+     exactly the loop of the benchmark issue 11 quoted its 61,258 msg/s from (commit
+     5862f3e), the definition its target (ten times the lock-step's ratio 0.024, so 0.24)
+     refers to. On these mcap bags both readers run within noise of each other (both
+     170-180k msg/s on a quiet 2-core machine, as does 5862f3e's own code today): the
+     issue's 61,258 was a loaded machine's figure, not a slower reader's. Both are printed;
+
 2. replay_bag through the real hybrid_allocator node, as a subprocess, in each mode:
    ``plain`` lock-step (``--no-pipeline``: one wrench, then its answers), ``pipelined`` (the
    default: wrenches between barriers in flight together, matched by count) and ``offline``
@@ -19,11 +28,13 @@ In one run, on bags generated into a temporary directory (10 ms apart, a fault m
    node's CPU seconds per wrench, on the long bag and on a bag ten times shorter (memory must
    not grow with bag length). The pipelined and plain outputs are compared byte for byte.
 
-Prints absolute figures and ratios against the baseline and against plain lock-step measured
-in the same run (no timing assertions). The machine may be shared: compare ratios only.
+Prints absolute figures and ratios against both baselines and against plain lock-step
+measured in the same run (no timing assertions). The machine may be shared: compare ratios
+only.
 """
 
 import argparse
+import contextlib
 import math
 import os
 from pathlib import Path
@@ -71,8 +82,34 @@ def make_bag(path, n):
     scenarios.write_input(path, events())
 
 
-def baseline(path, domain_id):
-    """Read ``path`` and publish every wrench raw, no subscriber waited for; return msg/s."""
+@contextlib.contextmanager
+def _read_ours(path):
+    """Open ``path`` as replay_bag does (reader.open_input_bag); yield its wrenches' CDR bytes."""
+    with open_input_bag(path) as bag:
+        yield (raw for _, _, raw in bag.messages(['/wrench_cmd']))
+
+
+@contextlib.contextmanager
+def _read_rosbags(path):
+    """Open ``path`` with rosbags' Reader as issue 11's benchmark did; yield the wrenches."""
+    reader = bagio.open_reader(path)
+    try:
+        conns = bagio.connections_for(reader, '/wrench_cmd')
+        yield (raw for _, _, raw in bagio.stream(reader, conns))
+    finally:
+        reader.close()
+
+
+OURS, ISSUE = 'baseline read+publish (our reader)', 'issue-11 baseline (rosbags reader)'
+#: label -> how the baseline reads the bag.
+BASELINES = {OURS: _read_ours, ISSUE: _read_rosbags}
+
+
+def baseline(path, domain_id, reader):
+    """Read ``path`` with ``reader`` and publish every wrench raw, no subscriber; return msg/s.
+
+    Timed from the first message to the last, the bag already open, as in issue 11's loop.
+    """
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from geometry_msgs.msg import Wrench
@@ -83,9 +120,9 @@ def baseline(path, domain_id):
     pub = node.create_publisher(Wrench, '/bench_wrench_cmd',
                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
     count = 0
-    with open_input_bag(path) as bag:
+    with reader(path) as messages:
         t = time.perf_counter()
-        for _, _, raw in bag.messages(['/wrench_cmd']):
+        for raw in messages:
             bagio.deserialize(raw, bagio.WRENCH)   # replay_bag decodes each wrench as well
             pub.publish(raw)
             count += 1
@@ -174,9 +211,11 @@ def _run(args, modes, work, domain_id):
         size = sum(f.stat().st_size for f in bag.iterdir()) / 2**20
         print(f'{label}: generated {n} wrench messages in {time.perf_counter() - t:.1f} s '
               f'({size:.1f} MiB)', flush=True)
-        base_rate, base_s = baseline(bag, domain_id)
-        print(f'{label}: baseline read+publish {base_rate:,.0f} msg/s ({base_s:.1f} s)',
-              flush=True)
+        bases = {}
+        for name, reader in BASELINES.items():
+            bases[name], base_s = baseline(bag, domain_id, reader)
+            print(f'{label}: {name} {bases[name]:,.0f} msg/s ({base_s:.2f} s)', flush=True)
+        base_rate, issue_rate = bases[OURS], bases[ISSUE]
         rates = {}
         for mode in modes:
             # Same bag name in every mode (it is written into the bag), so bytes compare.
@@ -189,8 +228,9 @@ def _run(args, modes, work, domain_id):
                    f'{1e6 * own_cpu / n:.0f} us' if mode != 'offline'
                    else f' (no node), CPU per wrench {1e6 * own_cpu / n:.0f} us')
             print(f'{label}: {mode} {rate:,.0f} msg/s, {wall:.1f} s wall incl. node start, '
-                  f'peak RSS {peak:.0f} MiB{cpu}; ratio {mode}/baseline '
-                  f'{rate / base_rate:.3f}', flush=True)
+                  f'peak RSS {peak:.0f} MiB{cpu}; ratio to our-reader baseline '
+                  f'{rate / base_rate:.3f}, to issue-11 baseline {rate / issue_rate:.3f} '
+                  f'(target 0.24)', flush=True)
         if 'plain' in rates:
             for mode in ('pipelined', 'offline'):
                 if mode in rates:
