@@ -35,7 +35,9 @@ topic belongs to the k-th wrench in flight: matched by count, as the simulator's
 does. Every fault message and every wrench the node rejects is a barrier: all answers are in
 before it is sent, and it goes through the plain lock-step (one input, then its effect).
 Pipelining needs the watchdog off (no unsolicited output can arrive); an output that matches no
-wrench in flight is a ReplayFailure, never attributed by guess.
+wrench in flight is a ReplayFailure, never attributed by guess. The caller reads ``burst``
+accepted wrenches ahead and publishes them back to back (replay.py): what is published, and
+in which order, is the same; only the hand-overs to Fast DDS's writer thread are fewer.
 
 Messages that arrive while nothing is awaited (the watchdog's zero setpoints when ``--rate``
 paces a gap longer than the node's ``input_timeout``) are returned as *unsolicited*, with the
@@ -65,7 +67,15 @@ NODE_PARAMETERS = ('publish_tuning', 'force_scale', 'torque_scale', 'input_timeo
 
 
 #: Wrenches in flight at most while pipelining (further bounded by the node's queue depth).
-PIPELINE_WINDOW = 256
+#: Both processes then work in long stretches, each DDS wake-up serving many samples: 1024
+#: replayed 30-50 % faster than 256 on two cores; 2048 and 4096 were slower again (bench/).
+PIPELINE_WINDOW = 1024
+
+#: Wrenches the replay reads and decodes before it publishes them back to back (at most half
+#: the window). Publishes interleaved with Python work hand Fast DDS's asynchronous writer
+#: thread one sample per wake-up, and it contends with the publishing thread for the writer's
+#: lock each time; a burst is handed over and sent together. 128: measured (bench/).
+PIPELINE_BURST = 128
 
 
 class ReplayFailure(Exception):
@@ -160,7 +170,9 @@ class LockstepClient:
         participant (passed to rclpy.init; None: $ROS_DOMAIN_ID). ``window``: wrenches in
         flight at most while pipelining: no more than the node's wrench_cmd queue holds (DDS
         discovery does not carry history and depth, so the caller states it: keep-all for a
-        node replay_bag started, the node's default depth for a running one).
+        node replay_bag started, the node's default depth for a running one). ``burst``
+        (set here, PIPELINE_BURST at most, half the window at most): how many accepted
+        wrenches the caller may read ahead and publish back to back.
         ``node_name``: the node's fully qualified name, for its parameter service (the name
         found on the graph is used when known). ``fast_path``: False forces the public-API
         receive path.
@@ -177,6 +189,7 @@ class LockstepClient:
         self.node_problem = node_problem or (
             lambda: None if alive() else 'the allocator node exited')
         self.window = max(1, int(window))
+        self.burst = max(1, min(PIPELINE_BURST, self.window // 2))
         self.node_name = node_name
         self._rclpy = rclpy
         self.context = rclpy.Context()

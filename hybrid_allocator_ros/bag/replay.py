@@ -570,6 +570,7 @@ class Replay:
             self.plot_data = {'times': [], 'golden': [], 'new': [], 'faults': [],
                               'start_ns': first_ns}
         in_flight = deque()
+        burst = []
         index = -1
         for topic, timestamp, raw in bag.messages(names):
             self.counts[topic]['replayed'] += 1
@@ -584,16 +585,18 @@ class Replay:
                 accepted = client.accepts_wrench(msg)
                 self.stats['sent'] += 1
                 if self.pipelined and accepted:
-                    done = client.pipeline_send(raw, pending)
-                    self._pipelined_done(recorder, in_flight, done)
-                    in_flight.append(pending)
+                    burst.append(pending)
+                    if len(burst) >= client.burst:
+                        self._send_burst(recorder, client, in_flight, burst)
                 else:
+                    self._send_burst(recorder, client, in_flight, burst)
                     self._pipelined_done(recorder, in_flight, client.pipeline_flush())
                     recorder.copy('wrench', timestamp, raw)
                     answer = client.send_wrench(raw, msg, str(pending))
                     self._wrench_done(recorder, pending, answer, accepted)
-                progress.update(index + 1 - len(in_flight))
+                progress.update(index + 1 - len(in_flight) - len(burst))
             else:
+                self._send_burst(recorder, client, in_flight, burst)
                 self._pipelined_done(recorder, in_flight, client.pipeline_flush())
                 fault_msg = bagio.deserialize(raw, FLOAT64_ARRAY,
                                               f'{args.input} t={timestamp}')
@@ -608,6 +611,7 @@ class Replay:
                 if self.plot_data is not None:
                     self.plot_data['faults'].append((timestamp, tuple(client.in_force or ())))
                 recorder.advance(timestamp)
+        self._send_burst(recorder, client, in_flight, burst)
         self._pipelined_done(recorder, in_flight, client.pipeline_flush())
         client.check_private()
         # Whatever the node still sends (a watchdog stop at the end of a paced replay).
@@ -620,6 +624,14 @@ class Replay:
         if self.golden_stream is not None:
             self.comparison.add_leftover(self.golden_stream.leftover())
         progress.update(index + 1, force=True)
+
+    def _send_burst(self, recorder, client, in_flight, burst):
+        """Publish the accepted wrenches read since the last burst, back to back (pipelined)."""
+        for pending in burst:
+            done = client.pipeline_send(pending.raw, pending)
+            self._pipelined_done(recorder, in_flight, done)
+            in_flight.append(pending)
+        burst.clear()
 
     def _pipelined_done(self, recorder, in_flight, done):
         for messages in done:
