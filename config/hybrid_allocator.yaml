@@ -3,8 +3,8 @@
 # or alone: every parameter they leave out keeps the default below).
 #   ros2 run hybrid_allocator_ros hybrid_allocator --ros-args --params-file config/hybrid_allocator.yaml
 # Keyed /** so that it applies under any namespace and node name (-r __ns:=/rov).
-# Every parameter except diagnostic_period, thrusters.*, robot_description, output.order and
-# qos_overrides can be changed at run time with `ros2 param set /hybrid_allocator NAME VALUE`;
+# Every parameter except diagnostic_period, batch_outputs, thrusters.*, robot_description,
+# output.order and qos_overrides can be changed at run time with `ros2 param set /hybrid_allocator NAME VALUE`;
 # it takes effect from the next message. Integers are accepted for double parameters
 # (1 -> 1.0), integral doubles for integer ones (100.0 -> 100; 99.5 is rejected).
 /**:
@@ -54,6 +54,7 @@
     input_timeout: 0.5
     publish_tuning: true    # thruster_demands (u) and wrench_achieved (B u)
     diagnostic_period: 1.0  # s between /diagnostics messages (start-up only)
+    batch_outputs: false    # a backlog's outputs together after it (start-up only; replay_bag)
     # QoS (start-up only). wrench_cmd is best effort so that best-effort and reliable
     # publishers both match; the fault topics are fixed at reliable + transient local.
     qos_overrides:

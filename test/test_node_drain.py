@@ -13,6 +13,7 @@ from geometry_msgs.msg import Wrench
 from hybrid_allocator_ros.allocation import DEFAULT_B
 from hybrid_allocator_ros.node import allocator_node as node_module
 import numpy as np
+import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -50,7 +51,17 @@ class CountingNode(node_module.HybridAllocatorNode):
     def __init__(self, **kwargs):
         """Start counting at zero."""
         self.wakeups = self.allocations = 0
+        self.events = []    # 'allocate', and the topic of every publish call, in order
         super().__init__(**kwargs)
+        for name in ('_setpoints_pub', '_in_force_pub'):
+            publisher = getattr(self, name)
+            publisher.publish = self._logged(publisher.publish, name[1:-4])
+
+    def _logged(self, publish, label):
+        def logged(msg):
+            self.events.append(label)
+            return publish(msg)
+        return logged
 
     def _on_wrench_queued(self, msg, info):
         self.wakeups += 1
@@ -58,6 +69,7 @@ class CountingNode(node_module.HybridAllocatorNode):
 
     def _on_wrench(self, msg):
         self.allocations += 1
+        self.events.append('allocate')
         super()._on_wrench(msg)
 
 
@@ -68,8 +80,13 @@ def wrench(tau):
     return msg
 
 
-def test_queued_wrenches_and_faults_in_reception_order(monkeypatch):
-    """Fault, two wrenches, fault, two wrenches, all queued: four answers, each in its state."""
+@pytest.mark.parametrize('batch_outputs', [False, True])
+def test_queued_wrenches_and_faults_in_reception_order(monkeypatch, batch_outputs):
+    """Fault, two wrenches, fault, two wrenches, all queued: four answers, each in its state.
+
+    With batch_outputs the same messages, but the setpoints of the wrenches before a fault
+    message are published just before its echo, the others at the end of the batch.
+    """
     # By hand (test_node's HT1 case): with HT1 out, columns b2..b4 of B give u exactly.
     a, b, c = (0.23, 0.04, -0.11), (-0.1, 0.2, 0.15), (0.2, 0.0, 0.0)
     sequence = [('faults', [0.0, 1.0, 1.0, 1.0]), ('wrench', a), ('wrench', b),
@@ -85,6 +102,7 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch):
     try:
         node = CountingNode(context=context, namespace=NS, parameter_overrides=[
             Parameter('input_timeout', Parameter.Type.DOUBLE, 0.0),
+            Parameter('batch_outputs', Parameter.Type.BOOL, batch_outputs),
             Parameter(f'qos_overrides./{NS}/wrench_cmd.subscription.reliability',
                       Parameter.Type.STRING, 'reliable'),
             Parameter(f'qos_overrides./{NS}/wrench_cmd.subscription.history',
@@ -119,6 +137,7 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch):
         assert spin_client_until(matched), 'the node was not discovered'
         assert spin_client_until(lambda: in_force), 'no latched fault state'
         in_force.clear()
+        node.events.clear()
 
         for topic, value in sequence:
             if topic == 'faults':
@@ -141,6 +160,10 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch):
         # the node's own), where rclpy alone wakes once per message.
         assert node.allocations == 4
         assert node.wakeups == 1
+        one_by_one = ['allocate', 'setpoints']
+        together = ['allocate', 'allocate', 'setpoints', 'setpoints']
+        answers = together if batch_outputs else one_by_one * 2
+        assert node.events == ['in_force'] + answers + ['in_force'] + answers
         node_exec.shutdown(timeout_sec=0.0)
         client_exec.shutdown(timeout_sec=0.0)
         client.destroy_node()

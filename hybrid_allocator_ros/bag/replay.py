@@ -67,7 +67,7 @@ with --node-running:
   difference from a freshly started node. Start the node as replay_bag starts its own:
 
     ros2 run hybrid_allocator_ros hybrid_allocator --ros-args \\
-      -p input_timeout:=0.0 \\
+      -p input_timeout:=0.0 -p batch_outputs:=true \\
       -p qos_overrides./wrench_cmd.subscription.reliability:=reliable
 
   input_timeout:=0.0 turns the watchdog off, so a pause of the replay (a loaded machine)
@@ -247,6 +247,10 @@ def _node_ros_args(args, tmap):
     # an asynchronous writer sends, and a keep-last history would drop the unsent ones.
     for topic in (SETPOINTS_TOPIC,) + tuple(TUNING_TOPICS):
         ros_args += ['-p', f'qos_overrides.{tmap.node_topic(topic)}.publisher.history:=keep_all']
+    # A pipelined window queues wrenches at the node: their answers go to DDS together after
+    # each drained batch, not one by one between allocations (the same messages in the same
+    # order; each hand-over to Fast DDS's writer thread costs more than an allocation).
+    ros_args += ['-p', 'batch_outputs:=true']
     return ros_args
 
 

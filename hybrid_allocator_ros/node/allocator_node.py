@@ -67,6 +67,7 @@ class HybridAllocatorNode(Node):
         self._settings = None
         self._awaiting = None
         self._listener_cache = None
+        self._held_outputs = None
         try:
             self._declare_parameters()
         except InvalidParameterTypeException as exc:
@@ -77,6 +78,7 @@ class HybridAllocatorNode(Node):
         except ParameterException as exc:
             raise ConfigurationError(f'invalid parameters: {exc}') from exc
         values = self._values()
+        self._batch_outputs = bool(values['batch_outputs'])
         try:
             self._configure(values)
         except ros_parameters.AwaitingDescription as exc:
@@ -323,24 +325,49 @@ class HybridAllocatorNode(Node):
         if self._takers is None or self._allocator is None:
             self._on_wrench_raw(msg)
             return
-        held = self._take(1)
-        drained = 0
-        while True:
-            while held is not None and _received_first(held[1], info):
-                self._on_faults(held[0])
-                held = self._take(1)
-            self._on_wrench_raw(msg)
-            if drained >= DRAIN_MAX and held is None:
-                break
-            taken = self._take(0)
-            if taken is None:
-                break
-            msg, info = taken
-            drained += 1
-            if held is None:
-                held = self._take(1)
+        if self._batch_outputs:
+            self._held_outputs = []
+        try:
+            held = self._take(1)
+            drained = 0
+            while True:
+                while held is not None and _received_first(held[1], info):
+                    # The outputs of the wrenches before a fault message go out before its
+                    # echo, as without batch_outputs.
+                    self._release_outputs()
+                    self._on_faults(held[0])
+                    held = self._take(1)
+                self._on_wrench_raw(msg)
+                if drained >= DRAIN_MAX and held is None:
+                    break
+                taken = self._take(0)
+                if taken is None:
+                    break
+                msg, info = taken
+                drained += 1
+                if held is None:
+                    held = self._take(1)
+        finally:
+            self._release_outputs()
+            self._held_outputs = None
         if held is not None:
             self._on_faults(held[0])
+
+    def _release_outputs(self):
+        """Publish the outputs held back by batch_outputs, in the order they were made."""
+        held = self._held_outputs
+        if held:
+            for publisher, raw in held:
+                publisher.publish(raw)
+            held.clear()
+
+    def _publish_output(self, publisher, raw):
+        """Publish one output of a wrench, or hold it for the end of the batch (batch_outputs)."""
+        held = self._held_outputs
+        if held is None:
+            publisher.publish(raw)
+        else:
+            held.append((publisher, raw))
 
     def _take(self, which):
         """Take a queued wrench (0) or fault message (1): (message, info dict), or None."""
@@ -417,16 +444,16 @@ class HybridAllocatorNode(Node):
                 settings.body_frame)
         else:
             sp_raw = self._out.fill(setpoints)[0]
-        self._setpoints_pub.publish(sp_raw)
+        self._publish_output(self._setpoints_pub, sp_raw)
         if listeners[1]:
-            self._forces_pub.publish(self._out.fill_forces(
+            self._publish_output(self._forces_pub, self._out.fill_forces(
                 settings.to_output(settings.forces(u))))
         if self._watchdog.fed():
             self.get_logger().info('wrench_cmd resumed')
         self._stats.record(result, settings.max_iterations)
         if tuning:
-            self._demands_pub.publish(u_raw)
-            self._achieved_pub.publish(tau_raw)
+            self._publish_output(self._demands_pub, u_raw)
+            self._publish_output(self._achieved_pub, tau_raw)
 
     def _listeners(self):
         """Return (a tuning topic has a subscriber, thruster_forces has one), cached.
