@@ -67,14 +67,16 @@ NODE_PARAMETERS = ('publish_tuning', 'force_scale', 'torque_scale', 'input_timeo
 
 
 #: Wrenches in flight at most while pipelining (further bounded by the node's queue depth).
-#: Both processes then work in long stretches, each DDS wake-up serving many samples: 1024
-#: replayed 30-50 % faster than 256 on two cores; 2048 and 4096 were slower again (bench/).
+#: Both processes then work in long stretches, each DDS wake-up serving many samples: with
+#: bursts of 128, 1024 replayed about 20 % faster than 256 on two cores; 2048 and 4096 were
+#: slower again (docs/bag_replay.md, round 4).
 PIPELINE_WINDOW = 1024
 
 #: Wrenches the replay reads and decodes before it publishes them back to back (at most half
 #: the window). Publishes interleaved with Python work hand Fast DDS's asynchronous writer
 #: thread one sample per wake-up, and it contends with the publishing thread for the writer's
-#: lock each time; a burst is handed over and sent together. 128: measured (bench/).
+#: lock each time; a burst is handed over and sent together. 128: measured (16-64 between
+#: one and 128; docs/bag_replay.md, round 4).
 PIPELINE_BURST = 128
 
 
