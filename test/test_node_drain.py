@@ -53,7 +53,7 @@ class CountingNode(node_module.HybridAllocatorNode):
         self.wakeups = self.allocations = 0
         self.events = []    # 'allocate', and the topic of every publish call, in order
         super().__init__(**kwargs)
-        for name in ('_setpoints_pub', '_in_force_pub'):
+        for name in ('_setpoints_pub', '_in_force_pub', '_demands_pub', '_achieved_pub'):
             publisher = getattr(self, name)
             publisher.publish = self._logged(publisher.publish, name[1:-4])
 
@@ -119,6 +119,10 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch, batch_output
                                    lambda m: setpoints.append(list(m.data)), KEEP_ALL)
         client.create_subscription(Float64MultiArray, 'thruster_faults_in_force',
                                    lambda m: in_force.append(list(m.data)), LATCHED)
+        # A tuning subscriber: the node publishes thruster_demands and wrench_achieved too.
+        demands = []
+        client.create_subscription(Float64MultiArray, 'thruster_demands',
+                                   lambda m: demands.append(list(m.data)), KEEP_ALL)
 
         def spin_client_until(predicate, timeout=15.0):
             deadline = time.monotonic() + timeout
@@ -132,6 +136,7 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch, batch_output
             return (wrench_pub.get_subscription_count() >= 1
                     and faults_pub.get_subscription_count() >= 1
                     and node._setpoints_pub.get_subscription_count() >= 1
+                    and node._demands_pub.get_subscription_count() >= 1
                     and node._in_force_pub.get_subscription_count() >= 1)
         # Discovery needs neither node spun (the participant's threads do it).
         assert spin_client_until(matched), 'the node was not discovered'
@@ -160,10 +165,15 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch, batch_output
         # the node's own), where rclpy alone wakes once per message.
         assert node.allocations == 4
         assert node.wakeups == 1
-        one_by_one = ['allocate', 'setpoints']
-        together = ['allocate', 'allocate', 'setpoints', 'setpoints']
+        # One by one: each wrench's outputs after its allocation. Batched: after the wrenches
+        # before a fault message (just before its echo) and at the end, topic by topic.
+        one_by_one = ['allocate', 'setpoints', 'demands', 'achieved']
+        together = ['allocate', 'allocate', 'setpoints', 'setpoints', 'demands', 'demands',
+                    'achieved', 'achieved']
         answers = together if batch_outputs else one_by_one * 2
         assert node.events == ['in_force'] + answers + ['in_force'] + answers
+        assert spin_client_until(lambda: len(demands) >= len(expected))
+        assert len(demands) == len(expected)
         node_exec.shutdown(timeout_sec=0.0)
         client_exec.shutdown(timeout_sec=0.0)
         client.destroy_node()

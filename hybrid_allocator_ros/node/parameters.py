@@ -181,10 +181,10 @@ SPECS = (
          0.05, 60.0, read_only=True),
     Spec('batch_outputs', False,
          'Wrenches taken from a backlog in one executor wake-up (at most 1 + DRAIN_MAX) '
-         'publish their outputs together after the last of them, not each after its own '
-         'allocation: the same messages in the same order per topic, fewer hand-overs to the '
-         'middleware, the earlier answers of a backlog later. replay_bag sets it for the node '
-         'it starts.',
+         'publish their outputs together after the last of them, topic by topic, not each '
+         'after its own allocation: the same messages in the same order per topic, fewer '
+         'hand-overs to the middleware, the earlier answers of a backlog later. replay_bag '
+         'sets it for the node it starts.',
          read_only=True),
     Spec('thrusters.source', PAPER,
          "Where the thruster geometry comes from: paper (the paper's normalised X, HT1..HT4), "
