@@ -134,9 +134,10 @@ def step_source(n):
             f'            p{i} = k{i}',
             f'        v{i} = {a[13]} if k{i} > 0 else {a[12]}',
         ]
-    ps = ', '.join(_names('p', n))
-    lines += [f'    if ({ps},) != key:', f'        return ({ps},)',
-              f'    return [{", ".join(_names("v", n))}]']
+    # Compared one by one: the common call certifies, and then builds no proposal tuple.
+    same = ' and '.join(f'p{i} == k{i}' for i in range(n))
+    lines += [f'    if {same}:', f'        return [{", ".join(_names("v", n))}]',
+              f'    return ({", ".join(_names("p", n))},)']
     return '\n'.join(lines) + '\n'
 
 
