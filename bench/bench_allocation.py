@@ -15,6 +15,7 @@ quadprog's equality-constrained QP for stage 2). Machines here are noisy: read t
 
 import argparse
 import gc
+import itertools
 import os
 import sys
 import time
@@ -211,12 +212,16 @@ def long_trajectory(calls):
     saturation patterns keep being met. A plain pseudoinverse matmul (NumPy P @ tau) is timed
     alternately in the same loop: its worst is the machine's own jitter. quadprog's median is
     measured on the same taus and fault states.
+
+    Each layout runs twice: as is, and with ``HybridAllocator.prepare()`` after every call,
+    as the node calls it once per executor wake-up, after publishing (idle work, outside the
+    timed call: its own cost is printed below the row).
     """
     print(f'\nlong trajectory, {calls} calls, fault change every 500: times in microseconds')
     print(f'{"layout":<14} {"p50":>6} {"p99":>7} {"max":>8} {"jitter":>8} {"max/(5p50+jit)":>14} '
           f'{"qp p50":>7} {"p50/qp":>7} {"p99/qp":>7} {"patterns":>8} {"steps":>5}')
-    rng = np.random.default_rng(11)
-    for name, B in layouts():
+    for (name, B), ahead in itertools.product(layouts(), (False, True)):
+        rng = np.random.default_rng(11)
         n = B.shape[1]
         k = np.arange(calls) * 0.02
         ext = np.abs(B).sum(axis=1)
@@ -229,6 +234,7 @@ def long_trajectory(calls):
         alloc = HybridAllocator(B=B)
         t_a, t_j = np.empty(calls), np.empty(calls)
         firsts, sides = np.zeros(calls, dtype=int), np.zeros(calls, dtype=int)
+        t_p, ahead_built = np.zeros(calls), 0
         results = []
         P = np.linalg.pinv(B)
         lists = taus.tolist()
@@ -248,6 +254,10 @@ def long_trajectory(calls):
                 t_a[j], t_j[j] = t1 - t0, t2 - t1
                 firsts[j], sides[j] = _rows_built(st) - built, len(st._batch) - batch
                 results.append(r)
+                if ahead:
+                    t3 = time.perf_counter_ns()
+                    ahead_built += alloc.prepare()
+                    t_p[j] = time.perf_counter_ns() - t3
             t_q = np.empty(calls)
             for j in range(calls):
                 if j % 500 == 0:
@@ -257,7 +267,7 @@ def long_trajectory(calls):
                 t_q[j] = time.perf_counter_ns() - t0
         finally:
             gc.enable()
-        t_a, t_j, t_q = t_a / 1e3, t_j / 1e3, t_q / 1e3
+        t_a, t_j, t_q, t_p = t_a / 1e3, t_j / 1e3, t_q / 1e3, t_p / 1e3
         steps = 0
         for j in range(0, calls, max(1, calls // 300)):
             s = fault[j // 500]
@@ -267,7 +277,8 @@ def long_trajectory(calls):
         a50, a99, amax, jit, q50 = (np.median(t_a), np.percentile(t_a, 99), t_a.max(),
                                     t_j.max(), np.median(t_q))
         patterns = sum(_rows_built(st) for st in alloc._states.values())
-        print(f'{name:<14} {a50:6.2f} {a99:7.2f} {amax:8.1f} {jit:8.1f} '
+        label = name.split(' (')[0] + (' + prepare' if ahead else '')
+        print(f'{label:<14} {a50:6.2f} {a99:7.2f} {amax:8.1f} {jit:8.1f} '
               f'{amax / (5 * a50 + jit):14.2f} {q50:7.2f} {a50 / q50:7.2f} {a99 / q50:7.2f} '
               f'{patterns:8d} {steps:5d}')
         worst = np.argsort(t_a)[::-1][:5]
@@ -275,6 +286,10 @@ def long_trajectory(calls):
               f'({100.0 * (firsts > 0).mean():.2f} %), with an SVD batch side '
               f'{int((sides > 0).sum())}; the 5 worst (us: patterns first used, batch sides): '
               + ', '.join(f'{t_a[j]:.0f}: {firsts[j]}, {sides[j]}' for j in worst))
+        if ahead:
+            print(f'{"":<14} prepare() after each call: {ahead_built} patterns built ahead, '
+                  f'mean {t_p.mean():.2f} us, p99 {np.percentile(t_p, 99):.1f} us, max '
+                  f'{t_p.max():.0f} us per call')
     print('targets: max/(5 p50 + jitter) <= 1, p99/qp <= 1.00, p50/qp <= 0.30; steps vs the '
           'reference (sampled) <= 1')
 

@@ -776,3 +776,55 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
             assert np.array_equal(_bits(st._gauge_c[:len(want)]), _bits(want))
             # Asymmetric bounds: Phi's centre is off the origin, the offsets differ.
             assert (box is None) == all(a == b for a, b in zip(want[3::5], want[4::5]))
+
+
+@pytest.mark.parametrize('n', [4, 6])
+def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
+    """prepare(): the warm pattern's one-thruster neighbours built ahead, results unchanged.
+
+    The same smooth trajectory (in and out of Phi, a fault change half-way) with and without
+    prepare() after every call gives the same u bit for bit and the same regions; with it,
+    fewer calls build rows themselves. Each call builds at most its budget, only neighbours of
+    the warm pattern, never the SVD batch.
+    """
+    rng = np.random.default_rng(241 + n)
+    B, u_min = layout(n, rng)
+    k = np.arange(2000) * 0.02
+    ext = np.abs(B).sum(axis=1)
+    taus = 1.3 * ext * np.stack([np.sin(0.31 * k), np.sin(0.23 * k + 1.0),
+                                 np.sin(0.17 * k + 2.0)], axis=1)
+    faults = [np.ones(n), rng.uniform(0.3, 1.0, n)]
+    runs = {}
+    for ahead in (False, True):
+        alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+        out, in_call = [], 0
+        for j, tau in enumerate(taus):
+            if j % 1000 == 0:
+                alloc.set_fault_bounds(faults[j // 1000])
+            st = alloc._state
+            before = len(st._patterns_in) + len(st._patterns_out)
+            r = alloc.allocate(tau)
+            in_call += len(st._patterns_in) + len(st._patterns_out) > before
+            out.append((r.u.tolist(), r.region))
+            if ahead:
+                warm = alloc._warm
+                cache = st._patterns_in if not warm[2] else st._patterns_out
+                had = set(cache)
+                built = alloc.prepare(max_patterns=3)
+                new = set(cache) - had
+                assert built == len(new) <= 3
+                assert all(sum(a != b for a, b in zip(key, warm[1])) == 1 for key in new)
+                assert not st._batch
+        runs[ahead] = out, in_call
+    assert runs[True][0] == runs[False][0]
+    assert runs[True][1] < runs[False][1] / 2
+    fresh = HybridAllocator(B=B, u_min=u_min)
+    assert fresh.prepare() == 0                    # no warm pattern yet: nothing to prepare
+    fresh.allocate(taus[0])
+    total = 0
+    while True:
+        built = fresh.prepare(max_patterns=2)
+        if built == 0:
+            break
+        total += built
+    assert 0 < total <= 2 * n and fresh.prepare() == 0

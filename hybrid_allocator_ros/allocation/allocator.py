@@ -304,6 +304,21 @@ class HybridAllocator:
         """Forget the warm start."""
         self._warm = None
 
+    def prepare(self, max_patterns=4):
+        """Build ahead the rows of the patterns the next calls may move to; return how many.
+
+        Call it when idle, after a result is used (the node does, once per executor wake-up).
+        A saturation pattern met for the first time in a fault state costs its coefficient
+        rows inside that call (7-10 us in a cold cache, several times a warm call); a smooth
+        command moves from the warm pattern to one of its one-thruster neighbours, so these
+        are built here instead, at most ``max_patterns`` per call (~3-5 us each), until the
+        neighbourhood is complete. Results are the same with or without it.
+        """
+        warm = self._warm
+        if warm is None:
+            return 0
+        return self._state.prepare(warm[1], not warm[2], max_patterns)
+
     # -- allocation ------------------------------------------------------------------------
     def allocate(self, tau):
         """Allocate the normalised virtual control input tau = (tau_X, tau_Y, tau_N).

@@ -236,6 +236,9 @@ class FaultState:
         self._spans = {}
         # With W_v = I the rows outside Phi are those inside (same maps, same rel): one cache.
         self._patterns_out = self._patterns_in if self._identity_W else {}
+        # Patterns whose neighbourhood prepare() has built, per rows side (shared as above).
+        self._prepared_in = set()
+        self._prepared_out = self._prepared_in if self._identity_W else set()
         self._batch = {}
         self._svd = None
         self._fp = None
@@ -563,6 +566,36 @@ class FaultState:
         if entry is None:
             return None
         return tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, *entry))
+
+    def prepare(self, key, inside, budget):
+        """Build the rows of ``key``'s one-thruster neighbours not built yet; return how many.
+
+        Idle work (``HybridAllocator.prepare``): a smooth command leaves a pattern for one of
+        these, and a pattern met for the first time pays its rows inside the call. At most
+        ``budget`` are built; the neighbourhood is marked done once none is left. Patterns
+        whose free set only the SVD batch solves are left alone (that batch is built when a
+        call needs it, not ahead). What a call returns does not change, only when the rows
+        are computed.
+        """
+        done = self._prepared_in if inside else self._prepared_out
+        if not key or key in done:
+            return 0
+        cache = self._patterns_in if inside else self._patterns_out
+        side = inside or self._identity_W
+        built = 0
+        for i, k in enumerate(key):
+            for v in (-1, 0, 1):
+                if v == k:
+                    continue
+                cand = key[:i] + (v,) + key[i + 1:]
+                if cand in cache or self._maps_of(side, self._free_id[self._index[cand]]) is None:
+                    continue
+                if built == budget:
+                    return built
+                self.coefficients(cand, inside)
+                built += 1
+        done.add(key)
+        return built
 
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
