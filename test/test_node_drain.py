@@ -67,6 +67,10 @@ class CountingNode(node_module.HybridAllocatorNode):
         self.wakeups += 1
         super()._on_wrench_queued(msg, info)
 
+    def _prepare_ahead(self):
+        self.events.append('prepare')
+        super()._prepare_ahead()
+
     def _on_wrench(self, msg):
         self.allocations += 1
         self.events.append('allocate')
@@ -171,7 +175,14 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch, batch_output
         together = ['allocate', 'allocate', 'setpoints', 'setpoints', 'demands', 'demands',
                     'achieved', 'achieved']
         answers = together if batch_outputs else one_by_one * 2
-        assert node.events == ['in_force'] + answers + ['in_force'] + answers
+        # The patterns the next wrenches may meet are built after everything went out.
+        assert node.events == ['in_force'] + answers + ['in_force'] + answers + ['prepare']
+        # The last wrench's pattern is all free (inside Phi_p): four of its eight neighbours
+        # (one thruster saturated) built ahead, beside its own rows.
+        state = node._allocator._state
+        assert node._allocator._warm[1] == (0, 0, 0, 0)
+        saturated = sorted(sum(abs(k) for k in key) for key in state._patterns_in)
+        assert saturated == [0, 1, 1, 1, 1]
         assert spin_client_until(lambda: len(demands) >= len(expected))
         assert len(demands) == len(expected)
         node_exec.shutdown(timeout_sec=0.0)

@@ -324,6 +324,7 @@ class HybridAllocatorNode(Node):
         self._listener_cache = None
         if self._takers is None or self._allocator is None:
             self._on_wrench_raw(msg)
+            self._prepare_ahead()
             return
         if self._batch_outputs:
             self._held_outputs = {}
@@ -352,6 +353,23 @@ class HybridAllocatorNode(Node):
             self._held_outputs = None
         if held is not None:
             self._on_faults(held[0])
+        self._prepare_ahead()
+
+    def _prepare_ahead(self):
+        """Idle work once everything of a wake-up is published (HybridAllocator.prepare).
+
+        The rows of the saturation patterns the next wrenches may move to are built now, not
+        inside the next allocation: a few microseconds here, after the setpoints went out,
+        instead of a first-use spike on the command path.
+        """
+        if self._allocator is None:
+            return
+        try:
+            self._allocator.prepare()
+        except Exception as exc:  # noqa: B902 - the node must outlive any input
+            self._stats.internal_errors += 1
+            self.get_logger().error(f'building patterns ahead failed: {exc!r}',
+                                    throttle_duration_sec=WARN_THROTTLE)
 
     def _release_outputs(self):
         """Publish the outputs held back by batch_outputs: topic by topic, each in its order.
