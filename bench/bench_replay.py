@@ -13,8 +13,8 @@ In one run, on bags generated into a temporary directory (10 ms apart, a fault m
    - ``baseline read+publish (our reader)``: reader.open_input_bag, as replay_bag reads today;
    - ``issue-11 baseline (rosbags reader)``: rosbags' Reader (bagio.open_reader / stream),
      exactly the loop of the benchmark issue 11 quoted its 61,258 msg/s from (commit
-     5862f3e), the definition its target (ten times the lock-step's ratio 0.024, so 0.24)
-     refers to. On these mcap bags both readers run within noise of each other (both
+     5862f3e), the definition its ratio 0.024 (and 0.24, ten times it) refers to. On these
+     mcap bags both readers run within noise of each other (both
      170-180k msg/s on a quiet 2-core machine, as does 5862f3e's own code today): the
      issue's 61,258 was a loaded machine's figure, not a slower reader's. Both are printed;
 
@@ -30,7 +30,11 @@ In one run, on bags generated into a temporary directory (10 ms apart, a fault m
 
 Prints absolute figures and ratios against both baselines and against plain lock-step
 measured in the same run (no timing assertions). The machine may be shared: compare ratios
-only.
+only. The target is issue 11's "ten times today's wrench msg/s on the same machine":
+pipelined / plain lock-step >= 10 in the same run (plain runs at the issue's 1,450 msg/s on
+a quiet 2-core machine, so >= ~14,500 msg/s too). Its ratio 0.24 against the baseline came
+from a baseline measured under load (61,258 msg/s; the same code reads 166-181k today), so
+the ratios against the baselines are printed for information, not as the target.
 """
 
 import argparse
@@ -229,13 +233,13 @@ def _run(args, modes, work, domain_id):
                    else f' (no node), CPU per wrench {1e6 * own_cpu / n:.0f} us')
             print(f'{label}: {mode} {rate:,.0f} msg/s, {wall:.1f} s wall incl. node start, '
                   f'peak RSS {peak:.0f} MiB{cpu}; ratio to our-reader baseline '
-                  f'{rate / base_rate:.3f}, to issue-11 baseline {rate / issue_rate:.3f} '
-                  f'(target 0.24)', flush=True)
+                  f'{rate / base_rate:.3f}, to issue-11 baseline {rate / issue_rate:.3f}',
+                  flush=True)
         if 'plain' in rates:
             for mode in ('pipelined', 'offline'):
                 if mode in rates:
-                    print(f'{label}: {mode}/plain lock-step {rates[mode] / rates["plain"]:.1f}x',
-                          flush=True)
+                    print(f'{label}: {mode}/plain lock-step {rates[mode] / rates["plain"]:.1f}x'
+                          + (' (target 10x)' if mode == 'pipelined' else ''), flush=True)
         if 'setpoints-plain' in rates and 'setpoints-pipelined' in rates:
             print(f'{label}: setpoints-pipelined/plain lock-step '
                   f'{rates["setpoints-pipelined"] / rates.get("plain", float("nan")):.1f}x, '
