@@ -828,3 +828,30 @@ def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
             break
         total += built
     assert 0 < total <= 2 * n and fresh.prepare() == 0
+
+
+@pytest.mark.parametrize('W_v', [None, [1.0, 10.0, 1.0]])
+@pytest.mark.parametrize('mode', MODES)
+def test_rank_deficient_fault_state_takes_w_v_and_the_units(W_v, mode):
+    """Regression: B short of rank (a thruster out of three), tau off range(B), u unclipped.
+
+    The columns left, (100, 100, 0) N and (0, 0, 10) N m, span a plane; tau = (100, 0, 0)
+    is off it. The dead thruster's 1000 sets row 2's scale. Least squares in tau's units
+    (W_v = I): min (100 u - 100)^2 + (100 u)^2, u_0 = 1/2; with W_v = diag(1, 10, 1):
+    min (100 u - 100)^2 + 100 (100 u)^2, u_0 = 1/101. The all-free solution took the W_v = I
+    rows of the normalised B (rows scaled to 1), whatever W_v: u_0 = 100/101 in both.
+    """
+    B = np.array([[100.0, 0.0, 0.0], [100.0, 1000.0, 0.0], [0.0, 0.0, 10.0]])
+    s = [1.0, 0.0, 1.0]
+    tau = [100.0, 0.0, 0.0]
+    want = [0.5 if W_v is None else 1.0 / 101.0, 0.0, 0.0]
+    for warm in (False, True):
+        alloc = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, mode=mode, warm_start=warm)
+        assert alloc.rank == 2
+        for _ in range(2):
+            r = alloc.allocate(tau)
+            np.testing.assert_allclose(r.u, want, rtol=0, atol=1e-12)
+            ref = exact_box(tau, B, -np.array(s), np.array(s), s,
+                            np.eye(3) if W_v is None else np.diag(W_v))
+            np.testing.assert_allclose(r.u, ref, rtol=0, atol=1e-9)
+            assert r.region == 'outside'
