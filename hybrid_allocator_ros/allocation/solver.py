@@ -285,9 +285,14 @@ class FaultState:
             P = C_in[self._index[self.free_key], :, 0:3].tolist()
             rel = self._batch_rel_free
         self._P = P
+        # B short of rank: tau off range(B) is never reached, so the all-free solution the
+        # pseudoinverse step returns when feasible is a least-squares one, and it must be W_v's
+        # (the W_v = I rows' is the optimum of another problem: the rows scaled to 1).
+        Pu = P if self.rank == 3 or self._identity_W else \
+            self.batch_side(False)[0][self._index[self.free_key], :, 0:3].tolist()
         pc = []
         for j in range(na):
-            row = P[j]
+            row = Pu[j]
             pc += [row[0], row[1], row[2], rel * (abs(row[0]) + abs(row[1]) + abs(row[2])),
                    self.lo[j], self.hi[j]]
         self._pinv_c = tuple(pc)
