@@ -339,25 +339,40 @@ def test_generated_rules_equal_their_plain_form_for_every_pattern(n):
         assert codegen.compiled(kind, size).source.startswith('# ')
 
 
-@pytest.mark.parametrize('n', [3, 4, 5, 6])
-def test_generated_reaches_equals_its_plain_form_and_the_exact_residual(n):
-    # 'reaches' says whether B u = tau within cut; the reference is the exact residual in
-    # rationals, with tau off B u by half or twice the cut in one row.
+@pytest.mark.parametrize('n', [3, 4, 6])
+def test_step_in_is_step_but_refuses_a_clipped_u(n):
+    # step_in: step's proposal or u, except None where step certifies a u that clipped a
+    # free thruster's closed form (x past its bound within the round-off allowance). The
+    # allowance is widened here so that such certificates occur; x is worked out in rationals.
     from fractions import Fraction
     rng = np.random.default_rng(67 + n)
-    fn = codegen.compiled('reaches', n)
-    assert fn.source.startswith('# does u reproduce tau')
-    for _ in range(300):
-        rows = rng.uniform(-1.0, 1.0, (3, n))
-        u = rng.uniform(-1.0, 1.0, n).tolist()
-        cut = float(10.0 ** rng.uniform(-12, -6))
-        tau = [float(sum(Fraction(b) * Fraction(x) for b, x in zip(row, u))) for row in rows]
-        r = int(rng.integers(3))
-        tau[r] += float(rng.choice([-1.0, 1.0]) * rng.choice([0.5, 2.0]) * cut)
-        c = tuple(rows.ravel().tolist())
-        exact = all(abs(sum(Fraction(b) * Fraction(x) for b, x in zip(row, u)) - Fraction(t))
-                    <= Fraction(cut) for row, t in zip(rows.tolist(), tau))
-        assert fn(u, *tau, cut, c) == codegen.reaches_plain(u, *tau, cut, c) == exact
+    B, u_min = layout(n, rng)
+    st = HybridAllocator(B=B, u_min=u_min)._state
+    fn = codegen.compiled('step_in', n)
+    assert fn.source.startswith('# saturation-pattern step')
+    ext = np.abs(st.B_alive).sum(axis=1)
+    clipped = certified = 0
+    for tau in rng.uniform(-1.2, 1.2, (40, 3)) * ext:
+        t = tuple(tau.tolist())
+        tn = max(abs(x) for x in t)
+        for key in st._keys:
+            c = list(st.coefficients(key))
+            for i in range(n):
+                c[i * codegen.ROW + 5] += 0.05          # a wide allowance on every row
+            c = tuple(c)
+            full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
+            assert got == codegen.step_in_plain(*t, tn, key, c), key
+            if full.__class__ is not list:
+                assert got == full
+                continue
+            certified += 1
+            x = [sum(Fraction(a) * Fraction(b) for a, b in zip(c[i * codegen.ROW:i * codegen.ROW + 3], t))
+                 + Fraction(c[i * codegen.ROW + 3]) for i in range(n)]
+            clips = any(k == 0 and not c[i * codegen.ROW + 12] <= x[i] <= c[i * codegen.ROW + 13]
+                        for i, k in enumerate(key))
+            clipped += clips
+            assert got == (None if clips else full), key
+    assert clipped and certified > clipped
 
 
 def test_plain_and_compiled_allocators_agree():

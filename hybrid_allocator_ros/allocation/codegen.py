@@ -94,17 +94,23 @@ def _names(prefix, count):
     return [f'{prefix}{k}' for k in range(count)]
 
 
-def step_source(n):
+def step_source(n, unclipped=False):
     """Source of step(t0, t1, t2, tn, key, c): certificate and active-set update of a pattern.
 
     Returns the pattern's u (a list) when its KKT certificate holds, else the next pattern (a
     tuple): a free thruster past a bound saturates there, a saturated thruster whose stage-1
     gradient (or, tied, stage-2 multiplier) has the wrong sign is freed. Same rule as
-    ``step_plain``.
+    ``step_plain``. With ``unclipped`` (``step_in``, see ``step_in_plain``) a certified
+    pattern whose u had a free thruster clipped to a bound returns None instead of u.
     """
-    lines = [f'# saturation-pattern step, {n} alive thrusters: certificate, else next pattern',
-             'def step(t0, t1, t2, tn, key, c):',
+    name = 'step_in' if unclipped else 'step'
+    what = ', None if u clips a free thruster' if unclipped else ''
+    lines = [f'# saturation-pattern step, {n} alive thrusters: certificate{what}, else next '
+             'pattern',
+             f'def {name}(t0, t1, t2, tn, key, c):',
              f'    {", ".join(_names("k", n))}, = key']
+    if unclipped:
+        lines.append('    cl = 0')
     cs = []
     for i in range(n):
         cs += [f'c{i}_{j}' for j in range(ROW)]
@@ -121,7 +127,15 @@ def step_source(n):
             f'            p{i} = -1',
             '        else:',
             f'            p{i} = 0',
-            f'        v{i} = {a[13]} if x > {a[13]} else ({a[12]} if x < {a[12]} else x)',
+        ]
+        if unclipped:
+            lines += [f'        if x > {a[13]}:', f'            v{i} = {a[13]}', '            cl = 1',
+                      f'        elif x < {a[12]}:', f'            v{i} = {a[12]}',
+                      '            cl = 1', '        else:', f'            v{i} = x']
+        else:
+            lines.append(f'        v{i} = {a[13]} if x > {a[13]} else ({a[12]} if x < {a[12]} '
+                         'else x)')
+        lines += [
             '    else:',
             f'        g = {a[0]} * t0 + {a[1]} * t1 + {a[2]} * t2 + {a[3]}',
             f'        e = {a[4]} * tn + {a[5]}',
@@ -136,9 +150,17 @@ def step_source(n):
         ]
     # Compared one by one: the common call certifies, and then builds no proposal tuple.
     same = ' and '.join(f'p{i} == k{i}' for i in range(n))
-    lines += [f'    if {same}:', f'        return [{", ".join(_names("v", n))}]',
+    lines.append(f'    if {same}:')
+    if unclipped:
+        lines += ['        if cl:', '            return None']
+    lines += [f'        return [{", ".join(_names("v", n))}]',
               f'    return ({", ".join(_names("p", n))},)']
     return '\n'.join(lines) + '\n'
+
+
+def step_in_source(n):
+    """Source of step_in: ``step`` that returns None for a certified u it had to clip."""
+    return step_source(n, unclipped=True)
 
 
 def rows_source(n):
@@ -181,27 +203,6 @@ def rows_source(n):
             f'q0, q1, q2, wb - (q0 * t0 + q1 * t1 + q2 * t2), rel * ({x[9]} + {x[10]} + {x[11]}), '
             f'rel * ({x[9]} * a0 + {x[10]} * a1 + {x[11]} * a2 + wb), l{i}, h{i})']
     lines.append(f'    return {" + ".join(f"r{i}" for i in range(n))}')
-    return '\n'.join(lines) + '\n'
-
-
-def reaches_source(n):
-    """Source of reaches(u, t0, t1, t2, cut, c) -> whether |B u - tau|_inf <= cut.
-
-    ``c`` holds B's three rows over the alive thrusters (n each). Each row's product is
-    summed left to right, as ``reaches_plain`` sums it. Runs on every certified call inside
-    Phi (solver.FaultState.warm_step), where a loop over the thrusters cost twice this.
-    """
-    lines = [f'# does u reproduce tau (B u = tau within cut), {n} alive thrusters',
-             'def reaches(u, t0, t1, t2, cut, c):',
-             f'    {", ".join(_names("u", n))}, = u']
-    cs = []
-    for r in range(3):
-        cs += [f'b{r}_{i}' for i in range(n)]
-    lines.append(f'    {", ".join(cs)}, = c')
-    for r in range(3):
-        terms = ' + '.join(f'b{r}_{i} * u{i}' for i in range(n))
-        lines += [f'    d = {terms} - t{r}', '    if d > cut or d < -cut:', '        return False']
-    lines.append('    return True')
     return '\n'.join(lines) + '\n'
 
 
@@ -268,8 +269,8 @@ def gauge_source(nf):
     return '\n'.join(lines) + '\n'
 
 
-SOURCES = {'step': step_source, 'pseudoinverse': pseudoinverse_source, 'gauge': gauge_source,
-           'rows': rows_source, 'reaches': reaches_source}
+SOURCES = {'step': step_source, 'step_in': step_in_source, 'pseudoinverse': pseudoinverse_source,
+           'gauge': gauge_source, 'rows': rows_source}
 # setpoints_source has its own entry point (setpoints): its constants are per output stage.
 
 
@@ -310,6 +311,21 @@ def step_plain(t0, t1, t2, tn, key, c):
     return u[0].tolist()
 
 
+def step_in_plain(t0, t1, t2, tn, key, c):
+    """Plain form of the generated ``step_in``: ``step_plain``, or None for a clipped u.
+
+    None when the pattern certifies but a free thruster's closed form lay past its bound
+    (within the certificate's round-off allowance) and was clipped to it.
+    """
+    out = step_plain(t0, t1, t2, tn, key, c)
+    if out.__class__ is not list:
+        return out
+    C = np.asarray(c, dtype=float).reshape(len(key), ROW)
+    x = C[:, 0] * t0 + C[:, 1] * t1 + C[:, 2] * t2 + C[:, 3]
+    free = np.array(key) == 0
+    return None if (free & ((x > C[:, 13]) | (x < C[:, 12]))).any() else out
+
+
 def pseudoinverse_plain(t0, t1, t2, tn, c):
     """Plain form of the generated ``pseudoinverse``: u = P tau clipped, bound test, pattern."""
     c = np.asarray(c, dtype=float).reshape(-1, 6)
@@ -319,18 +335,6 @@ def pseudoinverse_plain(t0, t1, t2, tn, c):
     ok = bool(np.all((x <= hi + e) & (x >= lo - e)))
     key = tuple(np.where(x >= hi, 1, np.where(x <= lo, -1, 0)).tolist())
     return np.clip(x, lo, hi).tolist(), ok, key
-
-
-def reaches_plain(u, t0, t1, t2, cut, c):
-    """Plain form of the generated ``reaches``: whether max_r |(B u)_r - tau_r| <= cut."""
-    n = len(u)
-    for r, t in enumerate((t0, t1, t2)):
-        d = 0.0
-        for b, x in zip(c[r * n:(r + 1) * n], u):
-            d += b * x
-        if abs(d - t) > cut:
-            return False
-    return True
 
 
 def gauge_plain(t0, t1, t2, c):
@@ -366,5 +370,5 @@ def setpoints_plain(u, directions, fwd, rev, inv_p, fs, signs):
     return out
 
 
-PLAIN = {'step': step_plain, 'pseudoinverse': pseudoinverse_plain, 'gauge': gauge_plain,
-         'reaches': reaches_plain}
+PLAIN = {'step': step_plain, 'step_in': step_in_plain, 'pseudoinverse': pseudoinverse_plain,
+         'gauge': gauge_plain}

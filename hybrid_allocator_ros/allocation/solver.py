@@ -299,8 +299,7 @@ class FaultState:
         self._pinv_fn = codegen.compiled('pseudoinverse', na) if compiled else \
             codegen.pseudoinverse_plain
         self._step_fn = codegen.compiled('step', na) if compiled else codegen.step_plain
-        self._reaches_fn = codegen.compiled('reaches', na) if compiled else codegen.reaches_plain
-        self._reaches_c = tuple(x for row in self.B_rows for x in row)
+        self._step_in_fn = codegen.compiled('step_in', na) if compiled else codegen.step_in_plain
         # Outside range(B) means outside Phi: orthonormal normals of range(B) when B lost rank.
         if self.rank < 3:
             U_svd = np.linalg.svd(np.array(self.B_rows))[0]
@@ -683,8 +682,8 @@ class FaultState:
         free set is known to span R^3 (else None). The rows side needs no gauge either:
         outside Phi (``outer``: certified with the W_v rows) one facet value beyond
         1 + TOL_NEAR proves tau still clearly outside, since the gauge is the largest facet
-        value; inside, a certified pattern whose free set spans R^3 and whose u (within the
-        bounds) reproduces tau puts tau in Phi (to round-off). When the warm pattern fails, the
+        value; inside, a certified pattern whose free set spans R^3 and whose free thrusters
+        needed no clipping puts tau in Phi (to round-off). When the warm pattern fails, the
         one its update proposes (the neighbour a smooth command moves to) is certified next,
         with the same rows.
 
@@ -708,21 +707,24 @@ class FaultState:
             nxt = step(t0, t1, t2, tn, out, c)
             return (nxt, out, False, c) if nxt.__class__ is list else (None, out, 'outer', None)
         patterns = self._patterns_in
-        # Inside, the certified u must also reproduce tau (codegen 'reaches'): a certificate
-        # lets a free thruster past its bound by its round-off allowance (then clipped), which
-        # with a spanning free set can be a tau outside Phi by more than TOL_NEAR; only a u
-        # in the box with B u = tau puts tau in Phi. Written out: the common call inside Phi.
+        # Inside, a certified u must also be the closed form itself, no free thruster clipped
+        # (step_in returns None otherwise): a certificate lets a free thruster past its bound
+        # by its round-off allowance, which with a spanning free set can be a tau outside Phi
+        # by more than TOL_NEAR. Unclipped, u is in the box and B u = tau to the closed form's
+        # round-off (kappa <= PY_COND_MAX, or the SVD batch's kappa <= COND_MAX: well below
+        # TOL_NEAR), which puts tau in Phi. Such a call goes the full path.
+        step_in = self._step_in_fn
         c = warm[4] or patterns.get(key) or self.coefficients(key, True)
-        out = step(t0, t1, t2, tn, key, c)
+        out = step_in(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
-            if (warm[5] or self._spanning(key)) and self._reaches_fn(
-                    out, t0, t1, t2, CUT * (tn + self.extent), self._reaches_c):
+            if warm[5] or self._spanning(key):
                 return out, key, True, c
             return None, None, None, None
+        if out is None:
+            return None, None, None, None
         c = patterns.get(out) or self.coefficients(out, True)
-        nxt = step(t0, t1, t2, tn, out, c)
-        if nxt.__class__ is list and self._spanning(out) and self._reaches_fn(
-                nxt, t0, t1, t2, CUT * (tn + self.extent), self._reaches_c):
+        nxt = step_in(t0, t1, t2, tn, out, c)
+        if nxt.__class__ is list and self._spanning(out):
             return nxt, out, True, c
         return None, out, 'inner', None
 
