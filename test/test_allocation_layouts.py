@@ -366,8 +366,9 @@ def test_step_in_is_step_but_refuses_a_clipped_u(n):
                 assert got == full
                 continue
             certified += 1
-            x = [sum(Fraction(a) * Fraction(b) for a, b in zip(c[i * codegen.ROW:i * codegen.ROW + 3], t))
-                 + Fraction(c[i * codegen.ROW + 3]) for i in range(n)]
+            row = codegen.ROW
+            x = [sum(Fraction(a) * Fraction(b) for a, b in zip(c[i * row:i * row + 3], t))
+                 + Fraction(c[i * row + 3]) for i in range(n)]
             clips = any(k == 0 and not c[i * codegen.ROW + 12] <= x[i] <= c[i * codegen.ROW + 13]
                         for i, k in enumerate(key))
             clipped += clips

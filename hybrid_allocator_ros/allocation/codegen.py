@@ -129,9 +129,10 @@ def step_source(n, unclipped=False):
             f'            p{i} = 0',
         ]
         if unclipped:
-            lines += [f'        if x > {a[13]}:', f'            v{i} = {a[13]}', '            cl = 1',
-                      f'        elif x < {a[12]}:', f'            v{i} = {a[12]}',
-                      '            cl = 1', '        else:', f'            v{i} = x']
+            lines += [f'        if x > {a[13]}:', f'            v{i} = {a[13]}',
+                      '            cl = 1', f'        elif x < {a[12]}:',
+                      f'            v{i} = {a[12]}', '            cl = 1', '        else:',
+                      f'            v{i} = x']
         else:
             lines.append(f'        v{i} = {a[13]} if x > {a[13]} else ({a[12]} if x < {a[12]} '
                          'else x)')
