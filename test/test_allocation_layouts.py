@@ -607,6 +607,14 @@ def test_batch_maps_leave_dependent_free_sets_to_the_svd_batch():
         np.testing.assert_allclose(r.u, ref, atol=1e-7)
 
 
+def smooth_trajectory(B, calls, dk, w):
+    """Return a smooth tau trajectory to 1.3 times Phi's extent and back (sines of rates w)."""
+    k = np.arange(calls) * dk
+    ext = np.abs(B).sum(axis=1)
+    return 1.3 * ext * np.stack([np.sin(w[0] * k), np.sin(w[1] * k + 1.0),
+                                 np.sin(w[2] * k + 2.0)], axis=1)
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_warm_step_gives_what_the_full_path_gives(n):
     """The warm start's shortcut (no pseudoinverse, no gauge) against the full path.
@@ -617,10 +625,7 @@ def test_warm_step_gives_what_the_full_path_gives(n):
     """
     rng = np.random.default_rng(227 + n)
     B, u_min = layout(n, rng)
-    k = np.arange(3000) * 0.01
-    ext = np.abs(B).sum(axis=1)
-    taus = 1.3 * ext * np.stack([np.sin(0.7 * k), np.sin(0.5 * k + 1.0),
-                                 np.sin(0.3 * k + 2.0)], axis=1)
+    taus = smooth_trajectory(B, 3000, 0.01, (0.7, 0.5, 0.3))
     fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full._state.warm_step = lambda *args: (None, None, None, None)
@@ -805,10 +810,7 @@ def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     """
     rng = np.random.default_rng(241 + n)
     B, u_min = layout(n, rng)
-    k = np.arange(2000) * 0.02
-    ext = np.abs(B).sum(axis=1)
-    taus = 1.3 * ext * np.stack([np.sin(0.31 * k), np.sin(0.23 * k + 1.0),
-                                 np.sin(0.17 * k + 2.0)], axis=1)
+    taus = smooth_trajectory(B, 2000, 0.02, (0.31, 0.23, 0.17))
     faults = [np.ones(n), rng.uniform(0.3, 1.0, n)]
     runs = {}
     for ahead in (False, True):
