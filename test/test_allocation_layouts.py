@@ -645,6 +645,69 @@ def test_warm_step_gives_what_the_full_path_gives(n):
     assert shortcut > len(taus) // 2
 
 
+@pytest.mark.parametrize('seed', range(12))
+def test_warm_step_gives_what_the_full_path_gives_on_random_states(seed):
+    """The warm start against the full path: random layouts, s_i, dead thrusters and W_v.
+
+    n = 3..6 in physical units, some thrusters weak or out, W_v full positive definite or
+    I: along a smooth trajectory in and out of Phi, the same u to 1e-9 and the same setpoints
+    in every call, and a region differing only within 1e-9 of dPhi (where either is right).
+    """
+    rng = np.random.default_rng(3100 + seed)
+    n = int(rng.integers(3, 7))
+    B, u_min = layout(n, rng)
+    s = np.where(rng.random(n) < 0.3, rng.uniform(0.01, 1.0, n), 1.0)
+    if seed % 3 == 0:
+        s[rng.integers(n)] = 0.0
+    A = rng.normal(size=(3, 3))
+    W_v = A @ A.T + 0.1 * np.eye(3) if seed % 2 else None
+    try:
+        fast = HybridAllocator(B=B, u_min=u_min, W_v=W_v, fault_bounds=s)
+    except ValueError:
+        pytest.skip('a state the core refuses (its conditioning)')
+    full = HybridAllocator(B=B, u_min=u_min, W_v=W_v, fault_bounds=s)
+    full._state.warm_step = lambda *args: (None, None, None, None)
+    for tau in smooth_trajectory(B, 600, 0.02, rng.uniform(0.1, 1.0, 3)):
+        a, b = fast.allocate(tau), full.allocate(tau)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+        assert a.setpoints.tolist() == b.setpoints.tolist()
+        if a.region != b.region:
+            g = fast._state.gauge(*(np.array(fast._row_scale) * tau).tolist())[0]
+            assert abs(g - 1.0) < 1e-9
+
+
+@pytest.mark.parametrize('seed', range(20))
+def test_warm_start_from_a_vertex_just_outside_phi_does_not_call_a_tau_further_out_inside(seed):
+    """The warm pattern certified within 1e-9 outside dPhi (W_v = I rows) has no free thruster.
+
+    Beyond a vertex of Phi (every thruster at a bound: the support point in direction d), tau
+    first just outside (the near band: certified with the W_v = I rows, a free set that spans
+    nothing), then 3e-3 further out along d. That pattern still passes the W_v = I
+    certificate there, but tau is clearly outside, where W_v's least squares decides: warm
+    start and full path must agree, and the region is 'outside'.
+    """
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 7))
+    B, u_min = layout(n, rng)
+    A = rng.normal(size=(3, 3))
+    W_v = A @ A.T + 0.05 * np.eye(3)
+    try:
+        fast = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+    except ValueError:
+        pytest.skip('a W_v the core refuses (its conditioning)')
+    full = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+    full._state.warm_step = lambda *args: (None, None, None, None)
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    vertex = B @ np.where(B.T @ d > 0, 1.0, u_min)
+    scale = np.abs(B).sum(axis=1).max()
+    for step in (1e-11, 1e-10, 3e-3):
+        tau = vertex + step * scale * d
+        a, b = fast.allocate(tau), full.allocate(tau)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+    assert a.region == b.region == 'outside'
+
+
 def test_with_options_builds_no_fault_state_and_leaves_the_original():
     """A solver or output change on a copy: same answers as a fresh allocator, nothing rebuilt."""
     rng = np.random.default_rng(229)
