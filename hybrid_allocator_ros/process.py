@@ -238,6 +238,24 @@ class Terminated(KeyboardInterrupt):
         super().__init__(f'terminated by {signal.Signals(signum).name}')
 
 
+def interrupted(exc):
+    """Return whether ``exc`` is, or was raised because of, Ctrl-C or a termination signal.
+
+    A KeyboardInterrupt (or Terminated) raised in Python code that a C extension called
+    reaches the caller as another exception chained from it: rclpy builds a message it
+    deserializes in Python, and pybind11 re-raises what happens there as a TypeError ('Unable
+    to convert function return value'). Such an exception is the interrupt, not a failure:
+    every tool's main treats it as one (exit 130, nodes stopped, no traceback).
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ if exc.__cause__ is not None else exc.__context__
+    return False
+
+
 @contextlib.contextmanager
 def signals_as_exceptions(signals=(signal.SIGTERM, signal.SIGHUP)):
     """Within the block, the given signals raise Terminated in the main thread.

@@ -281,3 +281,56 @@ def test_sim_trial_runs_in_a_held_private_domain(tmp_path, monkeypatch, lock_dir
     assert trial.main(['arc_ccw', '--accommodation', 'on', '--domain-id', '33',
                        '--output-dir', str(tmp_path)]) == 130
     assert seen == [33]
+
+
+def _interrupt_inside_rclpy_deserialize(monkeypatch):
+    """Return what rclpy raises when Ctrl-C lands while it builds a message in Python."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+    import std_msgs.msg._multi_array_layout as layout_module
+    data = serialize_message(Float64MultiArray(data=[1.0, 2.0]))
+
+    def interrupt(self, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(layout_module.MultiArrayLayout, '__init__', interrupt)
+    try:
+        deserialize_message(data, Float64MultiArray)
+    except BaseException as exc:  # noqa: B902 - what comes out is the point
+        return exc
+    finally:
+        monkeypatch.undo()
+    raise AssertionError('the interrupt did not come out of deserialize_message')
+
+
+def test_an_interrupt_a_c_extension_re_raised_is_still_an_interrupt(monkeypatch):
+    # The real chain: pybind11 turns a KeyboardInterrupt raised in the message's Python
+    # constructor into a TypeError (seen when sim_trial was interrupted under load).
+    exc = _interrupt_inside_rclpy_deserialize(monkeypatch)
+    assert not isinstance(exc, KeyboardInterrupt) and isinstance(exc, Exception)
+    assert process.interrupted(exc)
+    assert process.interrupted(KeyboardInterrupt())
+    assert process.interrupted(process.Terminated(signal.SIGTERM))
+    assert not process.interrupted(TypeError('Unable to convert function return value'))
+    try:
+        try:
+            raise ValueError('first')
+        except ValueError as first:
+            raise RuntimeError('second') from first
+    except RuntimeError as chained:
+        assert not process.interrupted(chained)
+
+
+def test_sim_trial_exits_130_when_the_interrupt_comes_out_as_another_error(
+        monkeypatch, tmp_path, capsys):
+    from hybrid_allocator_ros.sim import trial
+    exc = _interrupt_inside_rclpy_deserialize(monkeypatch)
+
+    def run(*args, **kwargs):
+        raise exc
+
+    monkeypatch.setattr(trial, 'run_in_process', run)
+    code = trial.main(['arc_ccw', '--in-process', '--duration', '1', '--accommodation', 'on',
+                       '--output-dir', str(tmp_path)])
+    assert code == 130
+    assert 'interrupted' in capsys.readouterr().err

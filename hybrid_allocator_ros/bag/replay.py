@@ -46,8 +46,8 @@ from .reader import open_input_bag
 from .topics import TopicMap
 from ..node.messages import (ACHIEVED_TOPIC, DEMANDS_TOPIC, FAULTS_IN_FORCE_TOPIC,
                              FAULTS_TOPIC, SETPOINTS_TOPIC, WRENCH_QOS, WRENCH_TOPIC)
-from ..process import (check_domain_id, NodeProcess, NoPrivateDomain, PrivateDomain,
-                       ros_environment, signals_as_exceptions)
+from ..process import (check_domain_id, interrupted, NodeProcess, NoPrivateDomain,
+                       PrivateDomain, ros_environment, signals_as_exceptions)
 
 EXIT_OK, EXIT_REGRESSION, EXIT_USAGE = 0, 1, 2
 
@@ -868,6 +868,11 @@ def main(argv=None):
     except KeyboardInterrupt as exc:
         # Ctrl-C, SIGTERM or SIGHUP (process.Terminated): everything the run created is gone.
         _fail(f'interrupted ({exc or "SIGINT"}); no output written')
+        return 130
+    except Exception as exc:  # noqa: B902 - Ctrl-C re-raised by a C extension: see interrupted
+        if not interrupted(exc):
+            raise
+        _fail('interrupted (SIGINT); no output written')
         return 130
     sys.stdout.flush()
     if args.json:

@@ -51,7 +51,7 @@ import yaml
 from . import report
 from .progress import parse_progress, ProgressBoard
 from .topics import parse_remaps, TopicMap
-from ..process import die_with_parent, find_executable, signals_as_exceptions
+from ..process import die_with_parent, find_executable, interrupted, signals_as_exceptions
 
 PROG = 'replay_suite'
 EXIT_OK, EXIT_REGRESSION, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -577,6 +577,11 @@ def main(argv=None):
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
+        print(f'{PROG}: interrupted; every replay_bag stopped', file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: B902 - Ctrl-C re-raised by a C extension: see interrupted
+        if not interrupted(exc):
+            raise
         print(f'{PROG}: interrupted; every replay_bag stopped', file=sys.stderr)
         return EXIT_INTERRUPTED
 

@@ -18,6 +18,7 @@ from hybrid_allocator_ros.node import messages as ros_messages
 from hybrid_allocator_ros.node import parameters as ros_parameters
 from hybrid_allocator_ros.node import watchdog
 from hybrid_allocator_ros.node.watchdog import Watchdog
+from hybrid_allocator_ros.process import interrupted
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
@@ -663,6 +664,9 @@ def main(args=None):
     except ConfigurationError as exc:
         print(f'[{NODE_NAME}] {exc}', file=sys.stderr)
         code = 1
+    except Exception as exc:  # noqa: B902 - Ctrl-C re-raised by a C extension: see interrupted
+        if not interrupted(exc):
+            raise
     finally:
         try:
             if node is not None:

@@ -30,6 +30,7 @@ from .loop import ClosedLoop
 from .ros_common import declare_float, parse_state, PROBE_TAU
 from .ros_common import RELIABLE_QOS, RUNNING, STATE_TOPIC, SYNC, WARMUP
 from ..node.messages import tau_to_wrench
+from ..process import interrupted
 
 
 class ControllerNode(Node):
@@ -87,9 +88,12 @@ def main(args=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as exc:
-        print(f'sim_controller: {exc}', file=sys.stderr)
-        code = 1
+    except Exception as exc:  # noqa: B902 - Ctrl-C re-raised by a C extension: see interrupted
+        if not interrupted(exc):
+            if not isinstance(exc, ValueError):
+                raise
+            print(f'sim_controller: {exc}', file=sys.stderr)
+            code = 1
     finally:
         if node is not None:
             node.destroy_node()

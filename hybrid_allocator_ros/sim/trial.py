@@ -35,8 +35,8 @@ from . import metrics
 from . import scenarios
 from . import vehicles
 from .loop import run_in_process
-from ..process import (domain_id_argument, NoPrivateDomain, PrivateDomain, ros_environment,
-                       signals_as_exceptions)
+from ..process import (domain_id_argument, interrupted, NoPrivateDomain, PrivateDomain,
+                       ros_environment, signals_as_exceptions)
 
 #: Scenarios of ``--demo`` (s of simulated time, and changes): a quarter of each arc, and the
 #: whole square on 2.5 m sides (all four legs and back to WP0). Long enough for the fault to
@@ -374,7 +374,12 @@ def _main(argv, stack):
     except KeyboardInterrupt:
         print('interrupted: nodes stopped', file=sys.stderr)
         return 130
-    except (TrialError, ValueError) as exc:
+    except Exception as exc:  # noqa: B902 - see process.interrupted
+        if interrupted(exc):
+            print('interrupted: nodes stopped', file=sys.stderr)
+            return 130
+        if not isinstance(exc, (TrialError, ValueError)):
+            raise
         print(f'sim_trial: {exc}', file=sys.stderr)
         return 1
     lines = ['', 'Fault accommodation (FA) on vs off, HT1 dead on the vehicle:']

@@ -66,6 +66,7 @@ from .ros_common import declare_float, declare_float_array
 from .ros_common import FINISHED, GO_TOPIC, RELIABLE_QOS, RUNNING, STATE_TOPIC, SYNC, WARMUP
 from .ros_common import SETPOINT_FIELDS, state_message
 from ..node.messages import LATCHED_QOS
+from ..process import interrupted
 
 #: Wall seconds between "still waiting" warnings of a running step.
 WARN_EVERY = 10.0
@@ -257,9 +258,14 @@ def main(args=None):
         code = run(node, executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
-    except ValueError as exc:
-        print(f'sim_vehicle: {exc}', file=sys.stderr)
-        code = 1
+    except Exception as exc:  # noqa: B902 - Ctrl-C re-raised by a C extension: see interrupted
+        if interrupted(exc):
+            code = 130
+        elif isinstance(exc, ValueError):
+            print(f'sim_vehicle: {exc}', file=sys.stderr)
+            code = 1
+        else:
+            raise
     finally:
         if node is not None:
             node.destroy_node()
