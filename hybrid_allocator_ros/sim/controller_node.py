@@ -89,11 +89,13 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:  # noqa: B902 - Ctrl-C re-raised by a C extension: see interrupted
-        if not interrupted(exc):
-            if not isinstance(exc, ValueError):
-                raise
+        if interrupted(exc):
+            pass
+        elif isinstance(exc, ValueError):
             print(f'sim_controller: {exc}', file=sys.stderr)
             code = 1
+        else:
+            raise
     finally:
         if node is not None:
             node.destroy_node()
