@@ -102,60 +102,54 @@ def step_source(n, unclipped=False):
     gradient (or, tied, stage-2 multiplier) has the wrong sign is freed. Same rule as
     ``step_plain``. With ``unclipped`` (``step_in``, see ``step_in_plain``) a certified
     pattern whose u had a free thruster clipped to a bound returns None instead of u.
+
+    Arranged for the common call, a free thruster inside its bounds: its round-off allowance
+    e >= 0 is computed only past a bound (within them no bound is exceeded by more than e),
+    the next pattern is the key with the thrusters that change overwritten (k_i), and
+    ``c[ROW * i + j]`` is read where used, not unpacked (most of a row goes unread).
     """
     name = 'step_in' if unclipped else 'step'
     what = ', None if u clips a free thruster' if unclipped else ''
     lines = [f'# saturation-pattern step, {n} alive thrusters: certificate{what}, else next '
-             'pattern',
+             f'pattern; coefficient j of thruster i is c[{ROW} i + j]',
              f'def {name}(t0, t1, t2, tn, key, c):',
-             f'    {", ".join(_names("k", n))}, = key']
+             f'    {", ".join(_names("k", n))}, = key',
+             '    ch = 0']
     if unclipped:
         lines.append('    cl = 0')
-    cs = []
+    clip = ['            cl = 1'] if unclipped else []
     for i in range(n):
-        cs += [f'c{i}_{j}' for j in range(ROW)]
-    lines.append(f'    {", ".join(cs)}, = c')
-    for i in range(n):
-        a = [f'c{i}_{j}' for j in range(ROW)]
+        a = [f'c[{i * ROW + j}]' for j in range(ROW)]
+        e = f'({a[4]} * tn + {a[5]})'
         lines += [
             f'    if k{i} == 0:',
-            f'        x = {a[0]} * t0 + {a[1]} * t1 + {a[2]} * t2 + {a[3]}',
-            f'        e = {a[4]} * tn + {a[5]}',
-            f'        if x > {a[13]} + e:',
-            f'            p{i} = 1',
-            f'        elif x < {a[12]} - e:',
-            f'            p{i} = -1',
-            '        else:',
-            f'            p{i} = 0',
-        ]
-        if unclipped:
-            lines += [f'        if x > {a[13]}:', f'            v{i} = {a[13]}',
-                      '            cl = 1', f'        elif x < {a[12]}:',
-                      f'            v{i} = {a[12]}', '            cl = 1', '        else:',
-                      f'            v{i} = x']
-        else:
-            lines.append(f'        v{i} = {a[13]} if x > {a[13]} else ({a[12]} if x < {a[12]} '
-                         'else x)')
-        lines += [
+            f'        v{i} = {a[0]} * t0 + {a[1]} * t1 + {a[2]} * t2 + {a[3]}',
+            f'        if v{i} > {a[13]}:',
+            f'            if v{i} > {a[13]} + {e}:',
+            f'                k{i} = 1',
+            '                ch = 1',
+            f'            v{i} = {a[13]}',
+        ] + clip + [
+            f'        elif v{i} < {a[12]}:',
+            f'            if v{i} < {a[12]} - {e}:',
+            f'                k{i} = -1',
+            '                ch = 1',
+            f'            v{i} = {a[12]}',
+        ] + clip + [
             '    else:',
+            f'        v{i} = {a[13]} if k{i} > 0 else {a[12]}',
             f'        g = {a[0]} * t0 + {a[1]} * t1 + {a[2]} * t2 + {a[3]}',
             f'        e = {a[4]} * tn + {a[5]}',
-            '        if g > e:',
-            f'            p{i} = 0',
-            '        elif g >= -e and '
+            '        if g > e or g >= -e and '
             f'{a[6]} * t0 + {a[7]} * t1 + {a[8]} * t2 + {a[9]} > {a[10]} * tn + {a[11]}:',
-            f'            p{i} = 0',
-            '        else:',
-            f'            p{i} = k{i}',
-            f'        v{i} = {a[13]} if k{i} > 0 else {a[12]}',
+            f'            k{i} = 0',
+            '            ch = 1',
         ]
-    # Compared one by one: the common call certifies, and then builds no proposal tuple.
-    same = ' and '.join(f'p{i} == k{i}' for i in range(n))
-    lines.append(f'    if {same}:')
+    # The common call certifies: no proposal tuple is built.
+    lines += ['    if ch:', f'        return ({", ".join(_names("k", n))},)']
     if unclipped:
-        lines += ['        if cl:', '            return None']
-    lines += [f'        return [{", ".join(_names("v", n))}]',
-              f'    return ({", ".join(_names("p", n))},)']
+        lines += ['    if cl:', '        return None']
+    lines.append(f'    return [{", ".join(_names("v", n))}]')
     return '\n'.join(lines) + '\n'
 
 

@@ -242,7 +242,8 @@ class FaultState:
         self._batch = {}
         self._svd = None
         self._fp = None
-        self._expand_idx = al
+        # Ascending: inserting each dead thruster's 0 at its index leaves the others in place.
+        self._dead_idx = tuple(i for i in range(self.n) if i not in al)
         if na == 0:
             self.rank = 0
             self.extent = 0.0
@@ -611,9 +612,10 @@ class FaultState:
 
     def expand(self, ua):
         """Return the full n-vector: dead thrusters get exactly 0."""
-        u = [0.0] * self.n
-        for i, x in zip(self._expand_idx, ua):
-            u[i] = x
+        # list.insert, not a loop over the n entries: this runs on every call with one out.
+        u = list(ua)
+        for i in self._dead_idx:
+            u.insert(i, 0.0)
         return u
 
     def solve(self, t0, t1, t2, tn, warm=None, max_iterations=20, tol=1e-9, tried=None):
