@@ -862,19 +862,25 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
             assert (box is None) == all(a == b for a, b in zip(want[3::5], want[4::5]))
 
 
+def _distance(a, b):
+    return sum(x != y for x, y in zip(a, b))
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
-    """prepare(): the warm pattern's one-thruster neighbours built ahead, results unchanged.
+    """prepare(): the patterns around the warm one built ahead, results unchanged.
 
-    The same smooth trajectory (in and out of Phi, a fault change half-way) with and without
-    prepare() after every call gives the same u bit for bit and the same regions; with it,
-    fewer calls build rows themselves. Each call builds at most its budget, only neighbours of
-    the warm pattern, never the SVD batch.
+    The same smooth trajectory (in and out of Phi, fault changes) with and without prepare()
+    after every call and every fault change gives the same u bit for bit and the same
+    regions; with it, far fewer calls build rows themselves. A call of prepare() with a warm
+    start builds at most its budget, only patterns within two thrusters of the warm one (on
+    either rows side), never the SVD batch; after a fault change it allocates the last tau
+    again, so that the next call starts warm.
     """
     rng = np.random.default_rng(241 + n)
     B, u_min = layout(n, rng)
-    taus = smooth_trajectory(B, 2000, 0.02, (0.31, 0.23, 0.17))
-    faults = [np.ones(n), rng.uniform(0.3, 1.0, n)]
+    taus = smooth_trajectory(B, 3000, 0.02, (0.31, 0.23, 0.17))
+    faults = [np.ones(n), rng.uniform(0.3, 1.0, n), np.r_[0.0, rng.uniform(0.3, 1.0, n - 1)]]
     runs = {}
     for ahead in (False, True):
         alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
@@ -882,33 +888,79 @@ def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
         for j, tau in enumerate(taus):
             if j % 1000 == 0:
                 alloc.set_fault_bounds(faults[j // 1000])
+                assert alloc._warm is None
+                if ahead:
+                    alloc.prepare()
+                    assert alloc._warm is not None      # the next call starts warm
             st = alloc._state
-            before = len(st._patterns_in) + len(st._patterns_out)
+            before = st.rows_built()
             r = alloc.allocate(tau)
-            in_call += len(st._patterns_in) + len(st._patterns_out) > before
+            in_call += st.rows_built() > before
             out.append((r.u.tolist(), r.region))
             if ahead:
                 warm = alloc._warm
-                cache = st._patterns_in if not warm[2] else st._patterns_out
-                had = set(cache)
+                had = {(True, k) for k in st._patterns_in} | \
+                    {(False, k) for k in st._patterns_out}
                 built = alloc.prepare(max_patterns=3)
-                new = set(cache) - had
+                new = ({(True, k) for k in st._patterns_in} |
+                       {(False, k) for k in st._patterns_out}) - had
                 assert built == len(new) <= 3
-                assert all(sum(a != b for a, b in zip(key, warm[1])) == 1 for key in new)
+                assert all(_distance(key, warm[1]) <= 2 for _, key in new)
                 assert not st._batch
         runs[ahead] = out, in_call
     assert runs[True][0] == runs[False][0]
-    assert runs[True][1] < runs[False][1] / 2
-    fresh = HybridAllocator(B=B, u_min=u_min)
-    assert fresh.prepare() == 0                    # no warm pattern yet: nothing to prepare
-    fresh.allocate(taus[0])
-    total = 0
+    assert runs[True][1] < runs[False][1] / 4, (runs[True][1], runs[False][1])
+
+
+@pytest.mark.parametrize('W_v', [None, [1.0, 0.3, 2.0]])
+def test_prepare_of_a_fresh_allocator_starts_at_rest_and_completes(W_v):
+    """A fresh allocator's prepare() allocates tau = 0, then builds around its pattern.
+
+    Called until it returns 0, it has built every pattern within two thrusters of the
+    all-free one that the scalar closed forms solve, on each rows side (one with W_v = I),
+    and nothing else; reset() forgets the warm start and the tau to start from.
+    """
+    from hybrid_allocator_ros.allocation.solver import _around
+    n = 4
+    rng = np.random.default_rng(251)
+    B, u_min = layout(n, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+    st = alloc._state
+    before = st.rows_built()
+    total = alloc.prepare(max_patterns=2)
+    assert alloc._warm is not None and alloc._warm[1] == st.free_key
     while True:
-        built = fresh.prepare(max_patterns=2)
+        built = alloc.prepare(max_patterns=2)
+        assert built <= 2
         if built == 0:
             break
         total += built
-    assert 0 < total <= 2 * n and fresh.prepare() == 0
+    both = not st._identity_W
+    want = {(side or not both, k) for k, side in _around(st.free_key, True, both)
+            if st.python_rows(k, side) is not None} | {(True, st.free_key)}
+    have = {(True, k) for k in st._patterns_in} | {(not both, k) for k in st._patterns_out}
+    assert have == want and total == st.rows_built() - before
+    alloc.reset()
+    assert alloc._warm is None and alloc.prepare() == 0
+
+
+@pytest.mark.parametrize('n', [3, 4, 6])
+def test_around_lists_each_pattern_within_two_thrusters_once_nearest_first(n):
+    """_around: one-thruster changes on the own side, the key and those on the other, then two."""
+    from hybrid_allocator_ros.allocation.solver import _around
+    key = tuple(itertools.islice(itertools.cycle((1, 0, -1)), n))
+    for both in (False, True):
+        got = list(_around(key, True, both))
+        assert len(got) == len(set(got))
+        dist = [(_distance(k, key), side) for k, side in got]
+        want = [(1, True)] * (2 * n)
+        if both:
+            want += [(0, False)] + [(1, False)] * (2 * n)
+        pairs = 4 * n * (n - 1) // 2
+        want += [(2, True)] * pairs + ([(2, False)] * pairs if both else [])
+        assert dist == want
+        assert {k for k, side in got if side} == {
+            k for k in itertools.product((-1, 0, 1), repeat=n) if 1 <= _distance(k, key) <= 2}
 
 
 @pytest.mark.parametrize('W_v', [None, [1.0, 10.0, 1.0]])

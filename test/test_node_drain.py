@@ -185,6 +185,16 @@ def test_queued_wrenches_and_faults_in_reception_order(monkeypatch, batch_output
         assert saturated == [0, 1, 1, 1, 1]
         assert spin_client_until(lambda: len(demands) >= len(expected))
         assert len(demands) == len(expected)
+        # A fault message in a wake-up of its own: in force and echoed, then the idle work,
+        # which allocates the last wrench again in the new state: the next one starts warm.
+        node.events.clear()
+        faults_pub.publish(Float64MultiArray(data=[1.0, 0.5, 1.0, 1.0]))
+        deadline = time.monotonic() + 15.0
+        while 'prepare' not in node.events and time.monotonic() < deadline:
+            node_exec.spin_once(timeout_sec=0.1)
+        assert node.events == ['in_force', 'prepare']
+        assert node._allocator.fault_bounds.tolist() == [1.0, 0.5, 1.0, 1.0]
+        assert node._allocator._warm is not None
         node_exec.shutdown(timeout_sec=0.0)
         client_exec.shutdown(timeout_sec=0.0)
         client.destroy_node()

@@ -188,6 +188,8 @@ class HybridAllocator:
         self._set_output(directions, reverse_ratio, thrust_exponent, full_scale)
         self._states = OrderedDict()
         self._warm = None
+        # The tau prepare() allocates to start warm (see there): at first, the vehicle at rest.
+        self._carry = (0.0, 0.0, 0.0)
         self._state = None
         self.fault_state_builds = 0
         self.last_build_seconds = 0.0
@@ -269,6 +271,10 @@ class HybridAllocator:
         else:
             self._states.move_to_end(key)
         if self._state is not state:
+            # The warm start belongs to the state it was certified in; its tau is kept for
+            # prepare(), which allocates it again in the new state (see there).
+            if self._warm is not None:
+                self._carry = self._warm[6:]
             self._warm = None
         self._state = state
         self._fault_bounds = s
@@ -302,7 +308,7 @@ class HybridAllocator:
 
     def reset(self):
         """Forget the warm start."""
-        self._warm = None
+        self._warm = self._carry = None
 
     def prepare(self, max_patterns=4):
         """Build ahead the rows of the patterns the next calls may move to; return how many.
@@ -312,12 +318,29 @@ class HybridAllocator:
         rows inside that call (7-10 us in a cold cache, several times a warm call); a smooth
         command moves from the warm pattern to one of its one-thruster neighbours, so these
         are built here instead, at most ``max_patterns`` per call (~3-5 us each), until the
-        neighbourhood is complete. Results are the same with or without it.
+        neighbourhood is complete.
+
+        With no warm start, after a change of fault state (which drops it), the last call's
+        tau is first allocated again in the new state (before the first call: tau = 0), so
+        that the next call starts warm, from rows already built, instead of with the full
+        solve (two to seven first uses, 25-80 us). Results are the same with or without it:
+        a warm start only chooses where the exact certification starts.
         """
         warm = self._warm
+        built = 0
         if warm is None:
-            return 0
-        return self._state.prepare(warm[1], not warm[2], max_patterns)
+            carry, self._carry = self._carry, None
+            if carry is None or not self.warm_start:
+                return 0
+            st = self._state
+            before = st.rows_built()
+            d0, d1, d2 = self._row_scale
+            self.allocate((carry[0] / d0, carry[1] / d1, carry[2] / d2))
+            built = st.rows_built() - before
+            warm = self._warm
+            if warm is None:
+                return built
+        return built + self._state.prepare(warm[1], not warm[2], max_patterns)
 
     # -- allocation ------------------------------------------------------------------------
     def allocate(self, tau):
@@ -364,7 +387,7 @@ class HybridAllocator:
             ua, key, inside, c = st.warm_step(t0, t1, t2, tn, warm)
             if ua is not None:
                 # A pattern certified inside spans R^3 (warm_step checked it).
-                self._warm = (ua, key, warm[2], warm[3], c, inside or None)
+                self._warm = (ua, key, warm[2], warm[3], c, inside or None, t0, t1, t2)
                 u = st.expand(ua) if st.dead else ua
                 return AllocationResult(
                     u, self._setpoints(*u), 0,
@@ -399,8 +422,10 @@ class HybridAllocator:
                       'pseudoinverse' if key == st.free_key else 'fixed_point')
         if self.warm_start:
             # The rows side (outer: W_v rows, with the facet that proves it) for warm_step;
-            # its rows and whether its free set spans are looked up there (solver.warm_step).
-            self._warm = None if key is None else (ua, key, not inner, f, None, None)
+            # its rows and whether its free set spans are looked up there (solver.warm_step);
+            # tau (normalised) for prepare() after a change of fault state.
+            self._warm = None if key is None else (ua, key, not inner, f, None, None, t0, t1,
+                                                   t2)
         u = st.expand(ua) if st.dead else ua
         return AllocationResult(u, self._setpoints(*u), iterations, region, self._B_rows)
 

@@ -239,6 +239,8 @@ class FaultState:
         # Patterns whose neighbourhood prepare() has built, per rows side (shared as above).
         self._prepared_in = set()
         self._prepared_out = self._prepared_in if self._identity_W else set()
+        # (key, rows side) -> where prepare() goes on around key (a generator, _around).
+        self._cursors = {}
         self._batch = {}
         self._svd = None
         self._fp = None
@@ -572,34 +574,47 @@ class FaultState:
             return None
         return tuple(pattern_rows(key, self._cols, self._w, self.lo, self.hi, *entry))
 
-    def prepare(self, key, inside, budget):
-        """Build the rows of ``key``'s one-thruster neighbours not built yet; return how many.
+    def rows_built(self):
+        """Return how many patterns' rows this state holds (one cache when W_v = I)."""
+        return len(self._patterns_in) + (0 if self._patterns_out is self._patterns_in
+                                         else len(self._patterns_out))
 
-        Idle work (``HybridAllocator.prepare``): a smooth command leaves a pattern for one of
-        these, and a pattern met for the first time pays its rows inside the call. At most
-        ``budget`` are built; the neighbourhood is marked done once none is left. Patterns
+    def prepare(self, key, inside, budget):
+        """Build the rows of the patterns around ``key`` not built yet; return how many.
+
+        Idle work (``HybridAllocator.prepare``): a pattern met for the first time pays its
+        rows inside the call (3-10 us each). A smooth command leaves ``key`` for a pattern
+        that differs in one thruster; one that crosses the boundary of Phi needs ``key``'s
+        patterns on the other rows side (``inside``: the W_v = I rows, else the W_v ones),
+        and the full update it then takes goes through patterns that differ in two. So they
+        are built in that order (see ``_around``), at most ``budget`` per call, resumed where
+        the last call for ``key`` stopped; ``key`` is marked done once none is left. Patterns
         whose free set only the SVD batch solves are left alone (that batch is built when a
         call needs it, not ahead). What a call returns does not change, only when the rows
         are computed.
         """
+        side = inside or self._identity_W
         done = self._prepared_in if inside else self._prepared_out
         if not key or key in done:
             return 0
-        cache = self._patterns_in if inside else self._patterns_out
-        side = inside or self._identity_W
+        cursors = self._cursors
+        around = cursors.get((key, side))
+        if around is None:
+            around = cursors[(key, side)] = _around(key, inside, not self._identity_W)
+        caches = (self._patterns_out, self._patterns_in)
+        maps_of, free_id, index = self._maps_of, self._free_id, self._index
+        identity = self._identity_W
         built = 0
-        for i, k in enumerate(key):
-            for v in (-1, 0, 1):
-                if v == k:
-                    continue
-                cand = key[:i] + (v,) + key[i + 1:]
-                if cand in cache or self._maps_of(side, self._free_id[self._index[cand]]) is None:
-                    continue
-                if built == budget:
-                    return built
-                self.coefficients(cand, inside)
-                built += 1
+        for cand, cand_inside in around:
+            if cand in caches[cand_inside] or \
+                    maps_of(cand_inside or identity, free_id[index[cand]]) is None:
+                continue
+            self.coefficients(cand, cand_inside)
+            built += 1
+            if built == budget:
+                return built
         done.add(key)
+        del cursors[(key, side)]
         return built
 
     def step(self, key, t0, t1, t2, tn, inside=True):
@@ -855,6 +870,31 @@ class FaultState:
         cand = cand[res[cand] <= best + CUT * (tn + self.extent)]
         k = int(cand[np.argmin(cost[cand])])
         return U[k].tolist(), self._keys[k]
+
+
+def _around(key, inside, both):
+    """Yield (pattern, rows side) around ``key`` in the order ``FaultState.prepare`` builds.
+
+    The patterns that differ from ``key`` in one thruster on its own side (``inside``); with
+    ``both`` (W_v != I: two rows sides), ``key`` and those on the other side; then the ones
+    that differ in two thrusters, on its side and then (``both``) on the other.
+    """
+    n = len(key)
+    others = [tuple(v for v in (-1, 0, 1) if v != k) for k in key]
+    one = [key[:i] + (v,) + key[i + 1:] for i in range(n) for v in others[i]]
+    sides = (inside, not inside) if both else (inside,)
+    for cand in one:
+        yield cand, inside
+    if both:
+        yield key, not inside
+        for cand in one:
+            yield cand, not inside
+    for side in sides:
+        for i in range(n):
+            for j in range(i + 1, n):
+                for v in others[i]:
+                    for w in others[j]:
+                        yield key[:i] + (v,) + key[i + 1:j] + (w,) + key[j + 1:], side
 
 
 def _rows_plain(key, m, s, rel):

@@ -130,7 +130,7 @@ class HybridAllocatorNode(Node):
             Wrench, ros_messages.WRENCH_TOPIC, self._on_wrench_queued, ros_messages.WRENCH_QOS,
             qos_overriding_options=qos_options, raw=True)
         faults_sub = self.create_subscription(
-            Float64MultiArray, ros_messages.FAULTS_TOPIC, self._on_faults,
+            Float64MultiArray, ros_messages.FAULTS_TOPIC, self._on_faults_alone,
             ros_messages.FAULTS_SUB_QOS)
         self._takers = _takers(wrench_sub, faults_sub)
         if self._awaiting:
@@ -265,6 +265,7 @@ class HybridAllocatorNode(Node):
             self._publish_in_force()
         self.get_logger().info(
             'parameters set: ' + ', '.join(f'{p.name}={p.value!r}' for p in own))
+        self._prepare_ahead()
 
     def _settings_bounds(self):
         """Return the fault_bounds parameter in force (cached: fault messages come at 100 Hz)."""
@@ -499,6 +500,11 @@ class HybridAllocatorNode(Node):
                 or self._achieved_pub.get_subscription_count() > 0,
                 self._forces_pub.get_subscription_count() > 0)
         return cached
+
+    def _on_faults_alone(self, msg):
+        """Take a fault message that came in a wake-up of its own, then do the idle work."""
+        self._on_faults(msg)
+        self._prepare_ahead()
 
     def _on_faults(self, msg):
         if self._allocator is None:
