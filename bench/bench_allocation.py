@@ -204,69 +204,88 @@ def fault_state_switch(calls=2000):
     print('targets: a new fault state in force in <= 200 us (n = 4), <= 1000 us (n = 6)')
 
 
-def long_trajectory(calls):
+def long_trajectory(calls, passes=3):
     """Time every call of a long trajectory through every region, with fault changes (spikes).
 
     tau sweeps beyond Phi and back (three incommensurate sines per axis); every 500 calls the
     fault state changes (healthy, a partial fault, a dead thruster, fresh random s_i), so new
     saturation patterns keep being met. A plain pseudoinverse matmul (NumPy P @ tau) is timed
-    alternately in the same loop: its worst is the machine's own jitter. quadprog's median is
-    measured on the same taus and fault states.
+    alternately in the same loop: its worst is the machine's own jitter. quadprog is timed on
+    the same taus and fault states.
 
-    Each layout runs twice: as is, and with ``HybridAllocator.prepare()`` after every call,
-    as the node calls it once per executor wake-up, after publishing (idle work, outside the
-    timed call: its own cost is printed below the row).
+    The trajectory runs ``passes`` times, each with a fresh allocator, so each pass does the
+    same work at the same call (its first uses are the same: checked). A call's time is the
+    least over the passes, for allocate, the matmul and quadprog alike: a pause of the machine
+    falls on one pass, a first-use spike of the code on all of them. The row "one pass" shows
+    the worst call of each pass on its own over 5 p50 + that pass's jitter, the issue's
+    measure read literally: on this machine it swings with whether a pause of the machine
+    lands on an allocate call (2-4 us) or on a matmul (1 us). The worst call is that after
+    the allocator's first call (its start-up, printed on its own).
+
+    Each layout runs twice: as is, and with ``HybridAllocator.prepare()`` after every call and
+    after every change of fault state, as the node calls it once per executor wake-up, after
+    publishing (idle work, outside the timed call: its own cost is printed below the row).
     """
-    print(f'\nlong trajectory, {calls} calls, fault change every 500: times in microseconds')
-    print(f'{"layout":<14} {"p50":>6} {"p99":>7} {"max":>8} {"jitter":>8} {"max/(5p50+jit)":>14} '
-          f'{"qp p50":>7} {"p50/qp":>7} {"p99/qp":>7} {"patterns":>8} {"steps":>5}')
+    print(f'\nlong trajectory, {calls} calls, fault change every 500, least of {passes} passes: '
+          'times in microseconds')
+    print(f'{"layout":<16} {"p50":>6} {"p99":>7} {"max":>7} {"jitter":>7} '
+          f'{"max/(5p50+jit)":>14} {"qp p50":>7} {"p50/qp":>7} {"p99/qp":>7} {"patterns":>8} '
+          f'{"steps":>5}')
     for (name, B), ahead in itertools.product(layouts(), (False, True)):
-        rng = np.random.default_rng(11)
         n = B.shape[1]
         k = np.arange(calls) * 0.02
         ext = np.abs(B).sum(axis=1)
         taus = 1.2 * ext * np.stack([np.sin(0.31 * k) * np.sin(0.05 * k + 0.3),
                                      np.sin(0.23 * k + 1.0) * np.sin(0.07 * k),
                                      np.sin(0.17 * k + 2.0) * np.sin(0.03 * k + 1.1)], axis=1)
+        rng = np.random.default_rng(11)
         states = [np.ones(n), np.r_[1.0, 0.5, np.ones(n - 2)], np.r_[0.0, np.ones(n - 1)]]
         fault = [states[(j // 500) % 3] if (j // 500) % 4 else rng.uniform(0.3, 1.0, n)
                  for j in range(0, calls, 500)]
-        alloc = HybridAllocator(B=B)
-        t_a, t_j = np.empty(calls), np.empty(calls)
-        firsts, sides = np.zeros(calls, dtype=int), np.zeros(calls, dtype=int)
-        t_p, ahead_built = np.zeros(calls), 0
-        results = []
         P = np.linalg.pinv(B)
         lists = taus.tolist()
-        gc.disable()
-        try:
-            for j in range(calls):
-                if j % 500 == 0:
-                    alloc.set_fault_bounds(fault[j // 500])
-                tau = lists[j]
-                st = alloc._state
-                built, batch = _rows_built(st), len(st._batch)
-                t0 = time.perf_counter_ns()
-                r = alloc.allocate(tau)
-                t1 = time.perf_counter_ns()
-                P @ taus[j]
-                t2 = time.perf_counter_ns()
-                t_a[j], t_j[j] = t1 - t0, t2 - t1
-                firsts[j], sides[j] = _rows_built(st) - built, len(st._batch) - batch
-                results.append(r)
-                if ahead:
-                    t3 = time.perf_counter_ns()
-                    ahead_built += alloc.prepare()
-                    t_p[j] = time.perf_counter_ns() - t3
-            t_q = np.empty(calls)
-            for j in range(calls):
-                if j % 500 == 0:
-                    qp = QuadprogAllocator(B, fault[j // 500])
-                t0 = time.perf_counter_ns()
-                qp.allocate(taus[j])
-                t_q[j] = time.perf_counter_ns() - t0
-        finally:
-            gc.enable()
+        t_a, t_j, t_q = (np.empty((passes, calls)) for _ in range(3))
+        firsts, sides = np.zeros((passes, calls), int), np.zeros((passes, calls), int)
+        t_p, ahead_built = np.zeros(calls), 0
+        for rep in range(passes):
+            alloc = HybridAllocator(B=B)
+            results = []
+            gc.disable()
+            try:
+                for j in range(calls):
+                    if j % 500 == 0:
+                        alloc.set_fault_bounds(fault[j // 500])
+                        if ahead:
+                            got = alloc.prepare()
+                            ahead_built += got if rep == 0 else 0
+                    tau = lists[j]
+                    st = alloc._state
+                    built, batch = st.rows_built(), len(st._batch)
+                    t0 = time.perf_counter_ns()
+                    r = alloc.allocate(tau)
+                    t1 = time.perf_counter_ns()
+                    P @ taus[j]
+                    t2 = time.perf_counter_ns()
+                    t_a[rep, j], t_j[rep, j] = t1 - t0, t2 - t1
+                    firsts[rep, j] = st.rows_built() - built
+                    sides[rep, j] = len(st._batch) - batch
+                    results.append(r)
+                    if ahead:
+                        t3 = time.perf_counter_ns()
+                        got = alloc.prepare()
+                        t4 = time.perf_counter_ns()
+                        if rep == 0:
+                            ahead_built += got
+                            t_p[j] = t4 - t3
+                for j in range(calls):
+                    if j % 500 == 0:
+                        qp = QuadprogAllocator(B, fault[j // 500])
+                    t0 = time.perf_counter_ns()
+                    qp.allocate(taus[j])
+                    t_q[rep, j] = time.perf_counter_ns() - t0
+            finally:
+                gc.enable()
+        same = bool((firsts == firsts[0]).all() and (sides == sides[0]).all())
         t_a, t_j, t_q, t_p = t_a / 1e3, t_j / 1e3, t_q / 1e3, t_p / 1e3
         steps = 0
         for j in range(0, calls, max(1, calls // 300)):
@@ -274,30 +293,36 @@ def long_trajectory(calls):
             u_ref = reference(B, s, taus[j])
             steps = max(steps, int(np.abs(results[j].setpoints -
                                           alloc.output.quantise(u_ref)).max()))
-        a50, a99, amax, jit, q50 = (np.median(t_a), np.percentile(t_a, 99), t_a.max(),
-                                    t_j.max(), np.median(t_q))
-        patterns = sum(_rows_built(st) for st in alloc._states.values())
+        least_a, least_j, least_q = t_a.min(axis=0), t_j.min(axis=0), t_q.min(axis=0)
+        # The allocator's first call (its start-up, from tau = 0 to a tau far out) is shown
+        # on its own: the worst is that of the control loop after it.
+        a50, a99, amax, jit, q50 = (np.median(least_a), np.percentile(least_a, 99),
+                                    least_a[1:].max(), least_j.max(), np.median(least_q))
+        patterns = sum(st.rows_built() for st in alloc._states.values())
         label = name.split(' (')[0] + (' + prepare' if ahead else '')
-        print(f'{label:<14} {a50:6.2f} {a99:7.2f} {amax:8.1f} {jit:8.1f} '
+        print(f'{label:<16} {a50:6.2f} {a99:7.2f} {amax:7.1f} {jit:7.1f} '
               f'{amax / (5 * a50 + jit):14.2f} {q50:7.2f} {a50 / q50:7.2f} {a99 / q50:7.2f} '
               f'{patterns:8d} {steps:5d}')
-        worst = np.argsort(t_a)[::-1][:5]
-        print(f'{"":<14} calls with a first use {int((firsts > 0).sum())} '
-              f'({100.0 * (firsts > 0).mean():.2f} %), with an SVD batch side '
-              f'{int((sides > 0).sum())}; the 5 worst (us: patterns first used, batch sides): '
-              + ', '.join(f'{t_a[j]:.0f}: {firsts[j]}, {sides[j]}' for j in worst))
+        one = [t_a[r].max() / (5 * np.median(t_a[r]) + t_j[r].max()) for r in range(passes)]
+        print(f'{"":<16} one pass: max/(5p50+jit) ' + ', '.join(f'{x:.2f}' for x in one) +
+              f' (worst calls {", ".join(f"{x:.0f}" for x in t_a.max(axis=1))} us, jitter '
+              f'{", ".join(f"{x:.0f}" for x in t_j.max(axis=1))} us)')
+        f0, s0 = firsts[0], sides[0]
+        worst = 1 + np.argsort(least_a[1:])[::-1][:5]
+        over = int((least_a[1:] > 5 * a50 + jit).sum())
+        print(f'{"":<16} calls with a first use {int((f0 > 0).sum())} '
+              f'({100.0 * (f0 > 0).mean():.2f} %), with two or more {int((f0 > 1).sum())}, '
+              f'with an SVD batch side {int((s0 > 0).sum())}'
+              f'{"" if same else " (NOT the same in every pass)"}; over 5 p50 + jitter {over}; '
+              f'the first call {least_a[0]:.0f} us ({f0[0]} first used); the 5 worst after it '
+              '(us: patterns first used, batch sides): '
+              + ', '.join(f'{least_a[j]:.0f}: {f0[j]}, {s0[j]}' for j in worst))
         if ahead:
-            print(f'{"":<14} prepare() after each call: {ahead_built} patterns built ahead, '
+            print(f'{"":<16} prepare() after each call: {ahead_built} patterns built ahead, '
                   f'mean {t_p.mean():.2f} us, p99 {np.percentile(t_p, 99):.1f} us, max '
                   f'{t_p.max():.0f} us per call')
     print('targets: max/(5 p50 + jitter) <= 1, p99/qp <= 1.00, p50/qp <= 0.30; steps vs the '
           'reference (sampled) <= 1')
-
-
-def _rows_built(st):
-    """Return how many patterns' rows fault state ``st`` holds (one cache when W_v = I)."""
-    return len(st._patterns_in) + (0 if st._patterns_out is st._patterns_in
-                                   else len(st._patterns_out))
 
 
 def forced_paths(taus):
