@@ -628,14 +628,20 @@ def test_warm_step_gives_what_the_full_path_gives(n):
     taus = smooth_trajectory(B, 3000, 0.01, (0.7, 0.5, 0.3))
     fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
-    full._state.warm_step = lambda *args: (None, None, None, None)
-    shortcut = 0
+    full._state.warm_step = lambda *args: (None,) * 5
+    shortcut = regauged = 0
     for tau in taus:
         st = fast._state
-        taken = st.warm_step(*(np.array(fast._row_scale) * tau).tolist(),
-                             float(np.abs(np.array(fast._row_scale) * tau).max()),
-                             fast._warm) if fast._warm is not None else None
+        t = (np.array(fast._row_scale) * tau).tolist()
+        warm = fast._warm
+        taken = st.warm_step(*t, float(np.abs(t).max()), warm) if warm is not None else None
         shortcut += taken is not None and taken[0] is not None
+        if taken is not None and taken[0] is not None and warm[2]:
+            n0, n1, n2, k = st._facet_rows[warm[3]]
+            # Outside, but no longer by the warm facet: the gauge's facet proved it.
+            if not (n0 * t[0] + n1 * t[1] + n2 * t[2]) * k > 1.0 + 1e-9:
+                regauged += 1
+                assert taken[4] == st.gauge(*t)[1] != warm[3]
         a, b = fast.allocate(tau), full.allocate(tau)
         np.testing.assert_allclose(a.u, b.u, atol=1e-9)
         assert a.setpoints.tolist() == b.setpoints.tolist()
@@ -643,6 +649,7 @@ def test_warm_step_gives_what_the_full_path_gives(n):
             assert abs(fast._state.gauge(*(np.array(fast._row_scale) * tau).tolist())[0]
                        - 1.0) < 1e-9
     assert shortcut > len(taus) // 2
+    assert regauged > 0
 
 
 @pytest.mark.parametrize('seed', range(12))
@@ -666,7 +673,7 @@ def test_warm_step_gives_what_the_full_path_gives_on_random_states(seed):
     except ValueError:
         pytest.skip('a state the core refuses (its conditioning)')
     full = HybridAllocator(B=B, u_min=u_min, W_v=W_v, fault_bounds=s)
-    full._state.warm_step = lambda *args: (None, None, None, None)
+    full._state.warm_step = lambda *args: (None,) * 5
     for tau in smooth_trajectory(B, 600, 0.02, rng.uniform(0.1, 1.0, 3)):
         a, b = fast.allocate(tau), full.allocate(tau)
         np.testing.assert_allclose(a.u, b.u, atol=1e-9)
@@ -696,7 +703,7 @@ def test_warm_start_from_a_vertex_just_outside_phi_does_not_call_a_tau_further_o
     except ValueError:
         pytest.skip('a W_v the core refuses (its conditioning)')
     full = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
-    full._state.warm_step = lambda *args: (None, None, None, None)
+    full._state.warm_step = lambda *args: (None,) * 5
     d = rng.normal(size=3)
     d /= np.linalg.norm(d)
     vertex = B @ np.where(B.T @ d > 0, 1.0, u_min)
@@ -826,7 +833,7 @@ def test_warm_step_does_not_call_inside_a_tau_its_bound_slack_let_through():
     tau = [-207.28672643951813, 6.563553812238308, 45.940073068084445]
     fast = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
     full = HybridAllocator(B=B, fault_bounds=s, W_v=W_v, u_min=u_min)
-    full._state.warm_step = lambda *args: (None, None, None, None)
+    full._state.warm_step = lambda *args: (None,) * 5
     for alloc in (fast, full):
         alloc.allocate(before)
     a, b = fast.allocate(tau), full.allocate(tau)

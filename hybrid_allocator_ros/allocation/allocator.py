@@ -384,17 +384,18 @@ class HybridAllocator:
         warm = self._warm
         tried = None
         if warm is not None and not self._approximate and st.gauge:
-            ua, key, inside, c = st.warm_step(t0, t1, t2, tn, warm)
+            ua, key, inside, c, f = st.warm_step(t0, t1, t2, tn, warm)
             if ua is not None:
-                # A pattern certified inside spans R^3 (warm_step checked it).
-                self._warm = (ua, key, warm[2], warm[3], c, inside or None, t0, t1, t2)
+                # A pattern certified inside spans R^3 (warm_step checked it); outside, f is
+                # the facet that proved it.
+                self._warm = (ua, key, warm[2], f, c, inside or None, t0, t1, t2)
                 u = st.expand(ua) if st.dead else ua
                 return AllocationResult(
                     u, self._setpoints(*u), 0,
                     'outside' if not inside else
                     'pseudoinverse' if key == st.free_key else 'fixed_point', self._B_rows)
             if key is not None:
-                tried = (key, inside)
+                tried = (key, inside, f)
         iterations = 0
         key = None
         inner, f = True, None

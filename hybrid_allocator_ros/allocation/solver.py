@@ -640,13 +640,14 @@ class FaultState:
         ``iterations`` counts eq. 16 updates; ``inside`` is True when tau is in Phi (zero
         residual), False when outside and None when B lost rank (the caller decides);
         ``inner`` whether the W_v = I rows were used, ``facet`` the gauge's facet or None.
-        ``tried``: what ``warm_step`` saw of the warm pattern (proposal, side), not redone.
+        ``tried``: what ``warm_step`` saw of the warm pattern (proposal, side, facet), not
+        redone.
         """
         if not self.lo:
             return [], 0, (), None, True, None
         if tried is not None and tried[1] == 'outer':
             # Proven clearly outside by one facet: no gauge; the pseudoinverse only if needed.
-            f = warm[3]
+            f = tried[2]
             return self._chains(t0, t1, t2, tn, warm, f, False, False, None, None, warm[1],
                                 tried[0], max_iterations, tol) + (False, f)
         if self._gauge_fn is not None:
@@ -691,7 +692,7 @@ class FaultState:
                             max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
-        """Certify the previous call's pattern, or the one it proposes: (u, key, inside, c).
+        """Certify the previous call's pattern, or the one it proposes: (u, key, inside, c, f).
 
         The common call of a smooth command (warm start, rank 3, the least-squares mode): no
         pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet, c,
@@ -699,30 +700,37 @@ class FaultState:
         free set is known to span R^3 (else None). The rows side needs no gauge either:
         outside Phi (``outer``: certified with the W_v rows) one facet value beyond
         1 + TOL_NEAR proves tau still clearly outside, since the gauge is the largest facet
-        value; inside, a certified pattern whose free set spans R^3 and whose free thrusters
-        needed no clipping puts tau in Phi (to round-off). When the warm pattern fails, the
+        value (when the warm facet no longer does, the gauge itself is asked); inside, a
+        certified pattern whose free set spans R^3 and whose free thrusters needed no
+        clipping puts tau in Phi (to round-off). When the warm pattern fails, the
         one its update proposes (the neighbour a smooth command moves to) is certified next,
         with the same rows.
 
-        Returns (u, key, inside, c) when certified (c: key's rows, for the next warm start);
-        else (None, proposal, side, None) for ``solve`` to go on from (side 'outer': tau proven
-        clearly outside; 'inner': the W_v = I rows' proposal of the warm pattern), or
-        (None, None, None, None).
+        Returns (u, key, inside, c, f) when certified (c: key's rows, for the next warm start;
+        f: outside, the facet that proves it, else None); else (None, proposal, side, None, f)
+        for ``solve`` to go on from (side 'outer': tau proven clearly outside by facet f;
+        'inner': the W_v = I rows' proposal of the warm pattern), or five None.
         """
         key = warm[1]
         step = self._step_fn
         if warm[2]:
-            n0, n1, n2, k = self._facet_rows[warm[3]]
+            f = warm[3]
+            n0, n1, n2, k = self._facet_rows[f]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
-                return None, None, None, None
+                # Another facet may prove it: the gauge (solve's own test of the side), and
+                # then the same steps solve would take, one by one.
+                g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
+                if not g > 1.0 + TOL_NEAR:
+                    return None, None, None, None, None
             patterns = self._patterns_out
             c = warm[4] or patterns.get(key) or self.coefficients(key, False)
             out = step(t0, t1, t2, tn, key, c)
             if out.__class__ is list:
-                return out, key, False, c
+                return out, key, False, c, f
             c = patterns.get(out) or self.coefficients(out, False)
             nxt = step(t0, t1, t2, tn, out, c)
-            return (nxt, out, False, c) if nxt.__class__ is list else (None, out, 'outer', None)
+            return (nxt, out, False, c, f) if nxt.__class__ is list else \
+                (None, out, 'outer', None, f)
         patterns = self._patterns_in
         # Inside, a certified u must also be the closed form itself, no free thruster clipped
         # (step_in returns None otherwise): a certificate lets a free thruster past its bound
@@ -735,15 +743,15 @@ class FaultState:
         out = step_in(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             if warm[5] or self._spanning(key):
-                return out, key, True, c
-            return None, None, None, None
+                return out, key, True, c, None
+            return None, None, None, None, None
         if out is None:
-            return None, None, None, None
+            return None, None, None, None, None
         c = patterns.get(out) or self.coefficients(out, True)
         nxt = step_in(t0, t1, t2, tn, out, c)
         if nxt.__class__ is list and self._spanning(out):
-            return nxt, out, True, c
-        return None, out, 'inner', None
+            return nxt, out, True, c, None
+        return None, out, 'inner', None, None
 
     def _spanning(self, key):
         """Return whether pattern ``key``'s free set spans R^3 (cached)."""
