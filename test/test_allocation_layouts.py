@@ -625,23 +625,31 @@ def test_warm_step_gives_what_the_full_path_gives(n):
     """
     rng = np.random.default_rng(227 + n)
     B, u_min = layout(n, rng)
-    taus = smooth_trajectory(B, 3000, 0.01, (0.7, 0.5, 0.3))
+    taus = np.vstack([smooth_trajectory(B, 3000, 0.01, (0.7, 0.5, 0.3)),
+                      smooth_trajectory(B, 3000, 0.02, (0.31, 0.23, 0.17))])
     fast = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
     full._state.warm_step = lambda *args: (None,) * 5
-    shortcut = regauged = 0
+    shortcut = regauged = entered = 0
     for tau in taus:
         st = fast._state
         t = (np.array(fast._row_scale) * tau).tolist()
         warm = fast._warm
         taken = st.warm_step(*t, float(np.abs(t).max()), warm) if warm is not None else None
         shortcut += taken is not None and taken[0] is not None
+        assert_warm_start_consistent(fast)
         if taken is not None and taken[0] is not None and warm[2]:
             n0, n1, n2, k = st._facet_rows[warm[3]]
-            # Outside, but no longer by the warm facet: the gauge's facet proved it.
             if not (n0 * t[0] + n1 * t[1] + n2 * t[2]) * k > 1.0 + 1e-9:
-                regauged += 1
-                assert taken[4] == st.gauge(*t)[1] != warm[3]
+                g, f = st.gauge(*t)
+                if taken[2]:
+                    # tau came into Phi: certified with the inside rows, no facet.
+                    entered += 1
+                    assert g <= 1.0 + 1e-9 and taken[4] is None
+                else:
+                    # Outside, but no longer by the warm facet: the gauge's facet proved it.
+                    regauged += 1
+                    assert taken[4] == f != warm[3]
         a, b = fast.allocate(tau), full.allocate(tau)
         np.testing.assert_allclose(a.u, b.u, atol=1e-9)
         assert a.setpoints.tolist() == b.setpoints.tolist()
@@ -649,7 +657,22 @@ def test_warm_step_gives_what_the_full_path_gives(n):
             assert abs(fast._state.gauge(*(np.array(fast._row_scale) * tau).tolist())[0]
                        - 1.0) < 1e-9
     assert shortcut > len(taus) // 2
-    assert regauged > 0
+    assert regauged > 0 and entered > 0, (regauged, entered)
+
+
+def assert_warm_start_consistent(alloc):
+    """Check that the warm start's rows are its pattern's own on the side it names."""
+    warm = alloc._warm
+    if warm is None:
+        return
+    st = alloc._state
+    u, key, outer, facet, c, spans = warm[:6]
+    if c is not None:
+        assert c == st.coefficients(key, not outer)
+    if outer:
+        assert facet is not None
+    if spans:
+        assert not outer and st._spanning(key)
 
 
 @pytest.mark.parametrize('seed', range(12))
@@ -676,6 +699,7 @@ def test_warm_step_gives_what_the_full_path_gives_on_random_states(seed):
     full._state.warm_step = lambda *args: (None,) * 5
     for tau in smooth_trajectory(B, 600, 0.02, rng.uniform(0.1, 1.0, 3)):
         a, b = fast.allocate(tau), full.allocate(tau)
+        assert_warm_start_consistent(fast)
         np.testing.assert_allclose(a.u, b.u, atol=1e-9)
         assert a.setpoints.tolist() == b.setpoints.tolist()
         if a.region != b.region:

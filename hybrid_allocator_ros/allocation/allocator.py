@@ -386,9 +386,10 @@ class HybridAllocator:
         if warm is not None and not self._approximate and st.gauge:
             ua, key, inside, c, f = st.warm_step(t0, t1, t2, tn, warm)
             if ua is not None:
-                # A pattern certified inside spans R^3 (warm_step checked it); outside, f is
+                # c: key's rows on the side certified (which may not be the warm pattern's);
+                # a pattern certified inside spans R^3 (warm_step checked it); outside, f is
                 # the facet that proved it.
-                self._warm = (ua, key, warm[2], f, c, inside or None, t0, t1, t2)
+                self._warm = (ua, key, not inside, f, c, inside or None, t0, t1, t2)
                 u = st.expand(ua) if st.dead else ua
                 return AllocationResult(
                     u, self._setpoints(*u), 0,

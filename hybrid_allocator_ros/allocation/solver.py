@@ -712,45 +712,80 @@ class FaultState:
         'inner': the W_v = I rows' proposal of the warm pattern), or five None.
         """
         key = warm[1]
-        step = self._step_fn
-        if warm[2]:
+        if not warm[2]:
+            patterns = self._patterns_in
+            # Inside, a certified u must also be the closed form itself, no free thruster
+            # clipped (step_in returns None otherwise): a certificate lets a free thruster past
+            # its bound by its round-off allowance, which with a spanning free set can be a tau
+            # outside Phi by more than TOL_NEAR. Unclipped, u is in the box and B u = tau to the
+            # closed form's round-off (kappa <= PY_COND_MAX, or the SVD batch's kappa <=
+            # COND_MAX: well below TOL_NEAR), which puts tau in Phi. Such a call goes the full
+            # path.
+            step_in = self._step_in_fn
+            c = warm[4] or patterns.get(key) or self.coefficients(key, True)
+            out = step_in(t0, t1, t2, tn, key, c)
+            if out.__class__ is list:
+                if warm[5] or self._spanning(key):
+                    return out, key, True, c, None
+                return None, None, None, None, None
+            if out is None:
+                return None, None, None, None, None
+            c = patterns.get(out) or self.coefficients(out, True)
+            nxt = step_in(t0, t1, t2, tn, out, c)
+            if nxt.__class__ is list and self._spanning(out):
+                return nxt, out, True, c, None
+            # tau may have left Phi: clearly outside (the gauge, solve's own test of the side),
+            # the warm pattern goes on with the outside rows, as below.
+            g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
+            if not g > 1.0 + TOL_NEAR:
+                return None, out, 'inner', None, None
+            c = None
+        else:
             f = warm[3]
             n0, n1, n2, k = self._facet_rows[f]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
-                # Another facet may prove it: the gauge (solve's own test of the side), and
-                # then the same steps solve would take, one by one.
+                # Another facet may prove it: the gauge, and then the same steps solve would
+                # take, one by one.
                 g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
                 if not g > 1.0 + TOL_NEAR:
-                    return None, None, None, None, None
-            patterns = self._patterns_out
-            c = warm[4] or patterns.get(key) or self.coefficients(key, False)
-            out = step(t0, t1, t2, tn, key, c)
-            if out.__class__ is list:
-                return out, key, False, c, f
-            c = patterns.get(out) or self.coefficients(out, False)
-            nxt = step(t0, t1, t2, tn, out, c)
-            return (nxt, out, False, c, f) if nxt.__class__ is list else \
-                (None, out, 'outer', None, f)
-        patterns = self._patterns_in
-        # Inside, a certified u must also be the closed form itself, no free thruster clipped
-        # (step_in returns None otherwise): a certificate lets a free thruster past its bound
-        # by its round-off allowance, which with a spanning free set can be a tau outside Phi
-        # by more than TOL_NEAR. Unclipped, u is in the box and B u = tau to the closed form's
-        # round-off (kappa <= PY_COND_MAX, or the SVD batch's kappa <= COND_MAX: well below
-        # TOL_NEAR), which puts tau in Phi. Such a call goes the full path.
-        step_in = self._step_in_fn
-        c = warm[4] or patterns.get(key) or self.coefficients(key, True)
-        out = step_in(t0, t1, t2, tn, key, c)
+                    return self._entering(t0, t1, t2, tn, key)
+            c = warm[4]
+        patterns = self._patterns_out
+        step = self._step_fn
+        c = c or patterns.get(key) or self.coefficients(key, False)
+        out = step(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
-            if warm[5] or self._spanning(key):
-                return out, key, True, c, None
+            return out, key, False, c, f
+        c = patterns.get(out) or self.coefficients(out, False)
+        nxt = step(t0, t1, t2, tn, out, c)
+        return (nxt, out, False, c, f) if nxt.__class__ is list else \
+            (None, out, 'outer', None, f)
+
+    def _entering(self, t0, t1, t2, tn, key):
+        """Certify inside an outside pattern ``key`` or a one-thruster change of it (warm_step).
+
+        tau has come into Phi (or within TOL_NEAR of it) from outside, where ``key`` was the
+        optimum: the optimum inside mostly differs from it in one thruster, one of those whose
+        update changes (the full update changes them all at once and may overshoot, which
+        solve's chains then leave by single changes: the same candidates, found later).
+        Certified as in warm_step's inside branch (step_in, a spanning free set).
+        """
+        patterns = self._patterns_in
+        step_in = self._step_in_fn
+        out = step_in(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
+        if out.__class__ is list:
+            if self._spanning(key):
+                return out, key, True, patterns[key], None
             return None, None, None, None, None
         if out is None:
             return None, None, None, None, None
-        c = patterns.get(out) or self.coefficients(out, True)
-        nxt = step_in(t0, t1, t2, tn, out, c)
-        if nxt.__class__ is list and self._spanning(out):
-            return nxt, out, True, c, None
+        for j, (a, b) in enumerate(zip(key, out)):
+            if a != b:
+                cand = key[:j] + (b,) + key[j + 1:]
+                c = patterns.get(cand) or self.coefficients(cand, True)
+                u = step_in(t0, t1, t2, tn, cand, c)
+                if u.__class__ is list and self._spanning(cand):
+                    return u, cand, True, c, None
         return None, out, 'inner', None, None
 
     def _spanning(self, key):
