@@ -12,20 +12,49 @@ Each wrench is one of K commands whose setpoint vectors are pairwise distinct (f
 relay and the allocator), so every setpoints message is matched to the wrench that caused it
 by walking the send sequence in order (ordered delivery); sends skipped are drops.
 
+``--fault-rate HZ`` adds what a fault detector that estimates thruster efficiency does: a
+second publisher in this process sends thruster_faults (Float64MultiArray, reliable +
+transient local like every fault publisher: messages.LATCHED_QOS) at HZ during every slice,
+each message fresh s_i in [0.3, 1] from a seeded RNG. The relay has no fault input and
+ignores them; a third row, node0, is the same node process in slices of their own with the
+stream paused (the last state stays in force), the baseline of what the stream costs it. Per
+rate the node's /diagnostics are read before and after: fault-state changes and their cost,
+allocations (what reached the allocator) against wrenches sent and setpoints received.
+
+Matching under changing s_i: the setpoints of a command depend on the state in force (eq.
+22-23), so a setpoints vector no longer names its command by itself. The node applies fault
+messages in the order sent (one reliable writer) and allocates wrenches in the order
+received, so each answer is the allocation of send j under fault message k, with j and k
+both non-decreasing from one answer to the next and k sent before the answer arrived; this
+process recomputes those allocations with the core (fresh allocators per state: the results
+do not depend on the history) and pairs each answer with the first (j, k) that reproduces it
+exactly (``match``). Drops are counted exactly (sends minus answers); an answer that no
+allocation reproduces is unmatched, and then no latency of that row is printed. When a slice
+dropped wrenches, an answer that a later send reproduces too is counted as ambiguous (its
+latency, from the earliest send, is an upper bound).
+
     python bench/bench_node_latency.py                  # 3 rates x 2 x 20 s: about 2.5 min
     python bench/bench_node_latency.py --duration 5 --rates 100 500
+    python bench/bench_node_latency.py --rates 500 --fault-rate 1000   # issue 9's scenario
+    python bench/bench_node_latency.py --rates 100 --fault-rate 100
 """
 
 import argparse
+import bisect
+from collections import OrderedDict
 import json
 import math
 import os
 import sys
 import time
+from typing import NamedTuple
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Wrench
 from hybrid_allocator_ros.allocation import DEFAULT_B
 from hybrid_allocator_ros.allocation import HybridAllocator
+from hybrid_allocator_ros.node import diagnostics as ros_diagnostics
+from hybrid_allocator_ros.node import messages as ros_messages
 from hybrid_allocator_ros.process import check_domain_id, NodeProcess, PrivateDomain
 from hybrid_allocator_ros.process import ros_environment
 import numpy as np
@@ -37,6 +66,7 @@ from rclpy.qos import QoSProfile
 from rclpy.qos import ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
+from std_msgs.msg import Float64MultiArray
 from std_msgs.msg import Int16MultiArray
 from std_msgs.msg import MultiArrayDimension
 from std_msgs.msg import MultiArrayLayout
@@ -44,9 +74,19 @@ from std_msgs.msg import MultiArrayLayout
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(ROOT, 'config', 'hybrid_allocator.yaml')
 PINV = np.linalg.pinv(DEFAULT_B)
+N_THRUSTERS = DEFAULT_B.shape[1]
 FULL_SCALE = 100
 WARMUP = 1.0  # seconds of traffic before the measured window (discovery, caches)
 DRAIN = 1.0   # seconds to wait for the last replies
+FAULT_LOW = 0.3  # s_i of the fault stream in [FAULT_LOW, 1]: weak, never dead
+FAULT_SEED = 9
+#: Later sends an answer is compared with when a slice dropped wrenches (ambiguity check).
+AMBIGUITY_SPAN = 64
+#: Fault target of issue 9: a 100 Hz fault estimate costs the node < 5 % of a core.
+FAULT_CPU_TARGET = 5.0
+FAULT_CPU_TARGET_RATE = 100.0
+#: The /diagnostics counters printed when they moved during a rate.
+REJECT_KEYS = ('rejected_wrench', 'rejected_faults', 'internal_errors')
 
 
 def relay_setpoints(tau):
@@ -99,9 +139,127 @@ def command_table(k, seed=7):
         seen_relay.add(b)
         taus.append(tau)
         regions[r.region] = regions.get(r.region, 0) + 1
-    node_keys = {tuple(alloc.allocate(t).setpoints.tolist()): i for i, t in enumerate(taus)}
-    relay_keys = {tuple(relay_setpoints(t).tolist()): i for i, t in enumerate(taus)}
-    return np.array(taus), node_keys, relay_keys, regions
+    return np.array(taus), regions
+
+
+class NodeModel:
+    """What the node answers to command ``key`` with fault message ``k`` in force (k = -1: none).
+
+    The core as the node runs it (config/hybrid_allocator.yaml: the constructor's defaults),
+    one allocator per fault state, so no answer depends on the order they are asked in. The
+    parameter fault_bounds of that file is all 1, so the state in force is the message's s
+    (the node's element-wise minimum); a state the core refuses leaves the one before in force,
+    as in the node. ``states`` is the fault stream's list, read as it grows.
+    """
+
+    def __init__(self, taus, states, cache=256):
+        """Keep the commands and the fault states; allocators are built when first asked."""
+        self.taus = taus
+        self.states = states
+        self.base = HybridAllocator()
+        self.cache = cache
+        self._entries = OrderedDict()
+
+    def _entry(self, k):
+        entry = self._entries.get(k)
+        if entry is not None:
+            self._entries.move_to_end(k)
+            return entry
+        if k < 0:
+            alloc = self.base
+        else:
+            try:
+                alloc = self.base.with_fault_bounds(self.states[k])
+            except ValueError:
+                alloc = None
+        entry = (alloc, {}) if alloc is not None else self._entry(k - 1)
+        self._entries[k] = entry
+        if len(self._entries) > self.cache:
+            self._entries.popitem(last=False)
+        return entry
+
+    def __call__(self, key, k):
+        """Return the setpoints tuple of command ``key`` under fault message ``k``."""
+        alloc, answers = self._entry(k)
+        sp = answers.get(key)
+        if sp is None:
+            sp = answers[key] = tuple(alloc.allocate(self.taus[key]).setpoints_list)
+        return sp
+
+
+class Match(NamedTuple):
+    """What :func:`match` found in one slice; the arrays have one entry per matched answer."""
+
+    latencies: np.ndarray  # s, in answer order
+    sends: np.ndarray      # the send each was paired with
+    faults: np.ndarray     # the fault message in force (the first that reproduces it)
+    ambiguous: np.ndarray  # True: a later send reproduces it too (only checked with drops)
+    behind: np.ndarray     # fault messages sent before its wrench, not in force at it
+    drops: int             # sends no answer was paired with
+    unknown: int           # answers no send reproduces
+    sent: int
+    k_end: int             # fault message in force at the last matched answer (or k_start)
+
+
+def match(sends, keys, received, expect, faults=None, k_start=-1, span=AMBIGUITY_SPAN):
+    """Pair answers with sends in order: the first (send j, fault message k) that reproduces one.
+
+    ``sends``: send times of the slice's wrenches, ``keys``: their commands; ``received``:
+    (arrival time, setpoints tuple) in arrival order; ``expect(key, k)``: the setpoints of
+    command ``key`` with fault message ``k`` in force (-1: none yet); ``faults``: send times of
+    the fault messages so far (ascending; None for a target that ignores them: k stays
+    ``k_start``). j and k never decrease from one answer to the next (the target handles each
+    topic in order), j is sent and k too before the answer arrives; the smallest such k is
+    taken, so k_end bounds the next slice's from below. Drops are exact whatever the pairing:
+    every answer is one send's. With drops, an answer that a later send (up to ``span`` on,
+    sent before it arrived) reproduces under the same window of k is counted ambiguous.
+    """
+    n = len(sends)
+    pairs = []  # (answer, send, k, k_lo at the time)
+    unknown = 0
+    j, k_lo = 0, k_start
+    for i, (t_recv, data) in enumerate(received):
+        k_hi = k_lo if faults is None else max(k_lo, bisect.bisect_left(faults, t_recv) - 1)
+        jj, k = j, None
+        while jj < n and sends[jj] < t_recv:
+            k = _state_reproducing(expect, keys[jj], data, k_lo, k_hi)
+            if k is not None:
+                break
+            jj += 1
+        if k is None:
+            unknown += 1
+            continue
+        pairs.append((i, jj, k, k_lo))
+        j, k_lo = jj + 1, k
+    drops = n - len(pairs)
+    ambiguous = np.zeros(len(pairs), dtype=bool)
+    if drops:
+        for p, (i, jj, _, lo) in enumerate(pairs):
+            t_recv, data = received[i]
+            hi = lo if faults is None else max(lo, bisect.bisect_left(faults, t_recv) - 1)
+            for alt in range(jj + 1, min(n, jj + 1 + span)):
+                if sends[alt] >= t_recv:
+                    break
+                if _state_reproducing(expect, keys[alt], data, lo, hi) is not None:
+                    ambiguous[p] = True
+                    break
+    latencies = np.array([received[i][0] - sends[jj] for i, jj, _, _ in pairs], dtype=float)
+    paired = np.array([jj for _, jj, _, _ in pairs], dtype=int)
+    in_force = np.array([k for _, _, k, _ in pairs], dtype=int)
+    if faults is None:
+        behind = np.zeros(len(pairs), dtype=int)
+    else:
+        behind = np.array([bisect.bisect_left(faults, sends[jj]) - 1 - k
+                           for _, jj, k, _ in pairs], dtype=int)
+    return Match(latencies, paired, in_force, ambiguous, behind, drops, unknown, n, k_lo)
+
+
+def _state_reproducing(expect, key, data, k_lo, k_hi):
+    """Return the first k in k_lo..k_hi under which command ``key`` gives ``data``, else None."""
+    for k in range(k_lo, k_hi + 1):
+        if expect(key, k) == data:
+            return k
+    return None
 
 
 def proc_cpu_seconds(pid):
@@ -120,28 +278,63 @@ def proc_rss_kib(pid):
     return 0
 
 
+class FaultStream:
+    """The fault detector's side: fresh s_i for every message, and when each was sent.
+
+    ``states[k]`` and ``sent[k]`` (perf_counter) of message k, over all slices of one target:
+    the node keeps the last state in force from one slice to the next.
+    """
+
+    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW):
+        """Seed the RNG; nothing is drawn yet."""
+        self.n = n
+        self.low = low
+        self.rng = np.random.default_rng(seed)
+        self.states = []
+        self.sent = []
+
+    def next_payload(self):
+        """Draw the next state and return its message as CDR bytes (recorded when sent)."""
+        s = self.rng.uniform(self.low, 1.0, self.n)
+        self.states.append(s)
+        return ros_messages.thruster_array_cdr(s.tolist())
+
+
 class Driver:
     """This process's side: publish wrenches on a timer, time-stamp the setpoints.
 
     One thread and the C++ events executor: the harness must not be the bottleneck at 1 kHz
     (rclpy's default executor costs a few hundred microseconds a callback, and a second
     thread would fight the first for the GIL). Both targets run the default executor, as
-    ros2 run does.
+    ros2 run does. With a FaultStream it publishes thruster_faults on a second timer, and it
+    keeps the target's last /diagnostics message (the node's).
     """
 
-    def __init__(self, domain_id, name='latency_driver'):
-        """Create the publisher and subscription in a private context."""
+    def __init__(self, domain_id, name='latency_driver', faults=None):
+        """Create the publishers and subscriptions in a private context."""
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(name, context=self.context)
         self.pub = self.node.create_publisher(Wrench, 'wrench_cmd', 10)
+        self.faults = faults
+        self.fault_pub = None if faults is None else self.node.create_publisher(
+            Float64MultiArray, ros_messages.FAULTS_TOPIC, ros_messages.LATCHED_QOS)
         self.received = []
         self.node.create_subscription(
             Int16MultiArray, 'thruster_setpoints',
             lambda m: self.received.append((time.perf_counter(), tuple(m.data))), 1000)
+        self.diagnostics = None  # (stamp in s, {key: value}) of the last status
+        self.node.create_subscription(DiagnosticArray, ros_messages.DIAGNOSTICS_TOPIC,
+                                      self._on_diagnostics, ros_messages.OUTPUT_QOS)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
+
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            if status.name == ros_diagnostics.STATUS_NAME:
+                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+                self.diagnostics = (stamp, {kv.key: kv.value for kv in status.values})
 
     def spin_for(self, seconds):
         """Process callbacks for ``seconds``."""
@@ -149,18 +342,31 @@ class Driver:
         while time.perf_counter() < end:
             self.executor.spin_once(timeout_sec=0.01)
 
-    def wait_matched(self, timeout=20.0):
-        """Wait until the target's subscription and publisher are discovered."""
+    def wait_matched(self, timeout=20.0, faults=False):
+        """Wait until the target's subscription(s) and publisher are discovered."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if (self.pub.get_subscription_count() >= 1
-                    and self.node.count_publishers('thruster_setpoints') >= 1):
+                    and self.node.count_publishers('thruster_setpoints') >= 1
+                    and (not faults or self.fault_pub.get_subscription_count() >= 1)):
                 return True
             self.spin_for(0.05)
         return False
 
-    def drive(self, taus, rate, seconds):
-        """Publish ``rate`` wrenches a second for ``seconds``; return (send times, keys)."""
+    def wait_diagnostics(self, after, timeout=5.0):
+        """Return the values of the first status stamped after ``after`` (time.time()), or None."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.diagnostics is not None and self.diagnostics[0] > after:
+                return self.diagnostics[1]
+            self.spin_for(0.05)
+        return None
+
+    def drive(self, taus, rate, seconds, fault_rate=0.0):
+        """Publish ``rate`` wrenches a second for ``seconds``; return (send times, keys).
+
+        With ``fault_rate`` a second timer publishes the fault stream meanwhile.
+        """
         n = int(round(rate * seconds))
         sends = np.empty(n)
         keys = np.arange(n) % len(taus)
@@ -171,11 +377,13 @@ class Driver:
             msgs.append(m)
         done = Future()
         count = [0]
+        timers = []
 
         def tick():
             i = count[0]
             if i >= n:
-                timer.cancel()
+                for t in timers:
+                    t.cancel()
                 if not done.done():
                     done.set_result(True)
                 return
@@ -183,9 +391,25 @@ class Driver:
             self.pub.publish(msgs[keys[i]])
             count[0] = i + 1
 
-        timer = self.node.create_timer(1.0 / rate, tick)
+        stream = self.faults
+        payload = [stream.next_payload()] if fault_rate > 0 else None
+
+        def fault_tick():
+            # Time-stamped before the publish, as the wrenches: a state is never credited
+            # with being in force before it was sent.
+            stream.sent.append(time.perf_counter())
+            self.fault_pub.publish(payload[0])
+            payload[0] = stream.next_payload()
+
+        timers.append(self.node.create_timer(1.0 / rate, tick))
+        if fault_rate > 0:
+            timers.append(self.node.create_timer(1.0 / fault_rate, fault_tick))
         self.executor.spin_until_future_complete(done, timeout_sec=seconds * 3 + 5)
-        self.node.destroy_timer(timer)
+        for t in timers:
+            self.node.destroy_timer(t)
+        if stream is not None:
+            # The state drawn for the next message was not sent.
+            del stream.states[len(stream.sent):]
         if count[0] < n:
             raise RuntimeError(f'sent only {count[0]} of {n} wrenches')
         return sends, keys
@@ -196,41 +420,19 @@ class Driver:
         self.context.try_shutdown()
 
 
-def match(sends, keys, received, table, t_from):
-    """Pair replies with sends in order; return (latencies of sends after t_from, drops, unknown).
-
-    Drops and latencies count only sends in the measured window (send time >= t_from).
-    """
-    latencies, matched = [], np.zeros(len(sends), dtype=bool)
-    unknown = 0
-    j = 0
-    for t_recv, data in received:
-        k = table.get(data)
-        if k is None:
-            unknown += 1
-            continue
-        # The next send with this key at or after j; skipped sends were dropped.
-        jj = j
-        while jj < len(sends) and keys[jj] != k:
-            jj += 1
-        if jj == len(sends):
-            unknown += 1
-            continue
-        matched[jj] = True
-        if sends[jj] >= t_from:
-            latencies.append(t_recv - sends[jj])
-        j = jj + 1
-    window = sends >= t_from
-    drops = int(np.sum(window & ~matched))
-    return np.array(latencies), drops, unknown, int(np.sum(window))
-
-
 class Target:
-    """One process under test (relay or node) in a DDS domain of its own, and its driver."""
+    """One process under test (relay or node) in a DDS domain of its own, and its driver.
 
-    def __init__(self, name, domain_id, log_dir):
+    ``expect``: the target's answer to a command under a fault message (see ``match``); the
+    node follows the fault stream, the relay does not.
+    """
+
+    def __init__(self, name, domain_id, log_dir, expect, faults=None):
         """Start the process and connect a Driver to it."""
         self.name = name
+        self.expect = expect
+        self.follows_faults = name == 'node'
+        self.k = -1  # fault message in force at the last matched answer
         env = ros_environment(domain_id=domain_id)
         log = os.path.join(log_dir, f'{name}.log')
         if name == 'node':
@@ -240,25 +442,29 @@ class Target:
             self.proc = NodeProcess(sys.executable, args=[os.path.abspath(__file__), '--relay'],
                                     env=env, log_path=log)
         self.proc.start()
-        self.driver = Driver(domain_id, f'latency_driver_{name}')
-        if not self.driver.wait_matched():
+        self.driver = Driver(domain_id, f'latency_driver_{name}', faults)
+        if not self.driver.wait_matched(faults=faults is not None and self.follows_faults):
             self.close()
             raise RuntimeError(f'{name} was not discovered')
         self.driver.spin_for(0.5)
         self.pid = self.proc.proc.pid
 
-    def segment(self, taus, rate, seconds, table):
-        """Drive one segment; return (latencies s, drops, unknown, sent, cpu s, wall s)."""
+    def segment(self, taus, rate, seconds, fault_rate=0.0):
+        """Drive one segment; return (Match, cpu s, wall s, fault messages sent)."""
         self.driver.received.clear()
+        stream = self.driver.faults
+        faults0 = 0 if stream is None else len(stream.sent)
         cpu0, wall0 = proc_cpu_seconds(self.pid), time.perf_counter()
-        sends, keys = self.driver.drive(taus, rate, seconds)
+        sends, keys = self.driver.drive(taus, rate, seconds, fault_rate)
         cpu1, wall1 = proc_cpu_seconds(self.pid), time.perf_counter()
         # Collect this segment's last replies before the other target's turn, while this
         # driver still time-stamps them as they arrive.
         self.driver.spin_for(DRAIN)
-        lat, drops, unknown, sent = match(sends, keys, list(self.driver.received), table,
-                                          sends[0])
-        return lat, drops, unknown, sent, cpu1 - cpu0, wall1 - wall0
+        faults = stream.sent if stream is not None and self.follows_faults else None
+        m = match(sends, keys, list(self.driver.received), self.expect, faults, self.k)
+        self.k = m.k_end
+        sent_faults = 0 if stream is None else len(stream.sent) - faults0
+        return m, cpu1 - cpu0, wall1 - wall0, sent_faults
 
     def close(self):
         """Stop the driver and the process; return whether the process was still alive."""
@@ -268,46 +474,113 @@ class Target:
         return alive
 
 
-def measure(targets, tables, rate, seconds, segments, taus):
-    """Alternate the targets in ``segments`` slices of ``seconds``; return one dict each.
+def measure(rows, rate, seconds, segments, taus):
+    """Alternate the rows in ``segments`` slices of ``seconds``; return one dict each.
 
-    Interleaving spreads whatever else the machine does over both targets alike.
+    A row is (name, Target, fault rate): node0 shares the node's process with the fault
+    stream paused. Interleaving spreads whatever else the machine does over all rows alike.
+    Returns (the dicts, diagnostics): with a fault stream, the node's /diagnostics values
+    before and after the rate and what this process counted meanwhile (warm-up included),
+    else None.
     """
-    acc = {t.name: {'lat': [], 'drops': 0, 'unknown': 0, 'sent': 0, 'cpu': 0.0, 'wall': 0.0}
-           for t in targets}
+    acc = {name: {'lat': [], 'behind': [], 'drops': 0, 'unknown': 0, 'ambiguous': 0, 'sent': 0,
+                  'faults': 0, 'cpu': 0.0, 'wall': 0.0} for name, _, _ in rows}
+    node = next((t for _, t, _ in rows if t.follows_faults), None)
+    counted = {'sent': 0, 'answers': 0, 'faults': 0}
+    diag0 = None
+    if node is not None and node.driver.faults is not None:
+        diag0 = node.driver.wait_diagnostics(time.time())
+
+    def run(target, fault_rate, seconds):
+        m, cpu, wall, nf = target.segment(taus, rate, seconds, fault_rate)
+        if target is node:
+            counted['sent'] += m.sent
+            counted['answers'] += m.sent - m.drops + m.unknown
+            counted['faults'] += nf
+        return m, cpu, wall, nf
+
     rss0 = {}
-    for t in targets:
-        t.segment(taus, rate, WARMUP, tables[t.name])
-        rss0[t.name] = proc_rss_kib(t.pid)
+    for name, t, fault_rate in rows:
+        run(t, fault_rate, WARMUP)
+        rss0[name] = proc_rss_kib(t.pid)
     for k in range(segments):
-        order = targets if k % 2 == 0 else targets[::-1]
-        for t in order:
-            lat, drops, unknown, sent, cpu, wall = t.segment(
-                taus, rate, seconds / segments, tables[t.name])
-            a = acc[t.name]
-            a['lat'].append(lat)
-            a['drops'] += drops
-            a['unknown'] += unknown
-            a['sent'] += sent
+        order = rows if k % 2 == 0 else rows[::-1]
+        for name, t, fault_rate in order:
+            m, cpu, wall, nf = run(t, fault_rate, seconds / segments)
+            a = acc[name]
+            a['lat'].append(m.latencies)
+            a['behind'].append(m.behind)
+            a['drops'] += m.drops
+            a['unknown'] += m.unknown
+            a['ambiguous'] += int(m.ambiguous.sum())
+            a['sent'] += m.sent
+            a['faults'] += nf
             a['cpu'] += cpu
             a['wall'] += wall
     results = []
-    for t in targets:
-        a = acc[t.name]
+    for name, t, fault_rate in rows:
+        a = acc[name]
         ms = np.concatenate(a['lat']) * 1e3
+        behind = np.concatenate(a['behind'])
+        # An unmatched answer means the pairing is wrong somewhere: no latency is trusted.
+        trusted = len(ms) and not a['unknown']
         results.append({
-            'target': t.name, 'rate_hz': rate, 'seconds': seconds, 'segments': segments,
-            'sent': a['sent'], 'received': int(len(ms)), 'drops': a['drops'],
-            'unknown': a['unknown'],
-            'p50_ms': float(np.percentile(ms, 50)) if len(ms) else math.nan,
-            'p99_ms': float(np.percentile(ms, 99)) if len(ms) else math.nan,
-            'max_ms': float(np.max(ms)) if len(ms) else math.nan,
+            'target': name, 'rate_hz': rate, 'fault_rate_hz': fault_rate, 'seconds': seconds,
+            'segments': segments, 'sent': a['sent'], 'received': int(len(ms)),
+            'drops': a['drops'], 'unknown': a['unknown'], 'ambiguous': a['ambiguous'],
+            'faults_sent': a['faults'],
+            'p50_ms': float(np.percentile(ms, 50)) if trusted else math.nan,
+            'p99_ms': float(np.percentile(ms, 99)) if trusted else math.nan,
+            'max_ms': float(np.max(ms)) if trusted else math.nan,
+            'faults_behind_p99': float(np.percentile(behind, 99)) if trusted else math.nan,
+            'faults_behind_max': int(np.max(behind)) if trusted else None,
             'cpu_percent': 100.0 * a['cpu'] / a['wall'],
-            'rss_start_kib': rss0[t.name],
-            'rss_growth_kib': proc_rss_kib(t.pid) - rss0[t.name],
+            'rss_start_kib': rss0[name],
+            'rss_growth_kib': proc_rss_kib(t.pid) - rss0[name],
             'survived': t.proc.running(),
         })
-    return results
+    diagnostics = None
+    if diag0 is not None:
+        diagnostics = {'before': diag0, 'after': node.driver.wait_diagnostics(time.time()),
+                       'counted': counted}
+    return results, diagnostics
+
+
+def diagnostics_summary(diag):
+    """Return the per-rate figures of the node's /diagnostics (deltas where they are counters).
+
+    fault_state_ms_max is since start-up; the ms values carry the node's 3 significant digits.
+    """
+    before, after, counted = diag['before'], diag['after'], diag['counted']
+    if before is None or after is None:
+        return {'error': 'no /diagnostics from the node'}
+
+    def delta(key, cast=int):
+        return cast(after[key]) - cast(before[key])
+
+    return {
+        'wrenches_sent': counted['sent'], 'allocations': delta('allocations'),
+        'answers_received': counted['answers'], 'faults_sent': counted['faults'],
+        'fault_state_changes': delta('fault_state_changes'),
+        'fault_state_ms_total': delta('fault_state_ms_total', float),
+        'fault_state_ms_last': float(after['fault_state_ms_last']),
+        'fault_state_ms_max_since_start': float(after['fault_state_ms_max']),
+        'rejected_wrench': delta('rejected_wrench'), 'rejected_faults': delta('rejected_faults'),
+        'internal_errors': delta('internal_errors'),
+    }
+
+
+def row_line(r):
+    """Return a row of the table (latencies only where every answer was matched)."""
+    if r['unknown'] or not r['received']:
+        lat = f'{"-":>7} {"-":>7} {"-":>7}'
+    else:
+        lat = f'{r["p50_ms"]:>7.3f} {r["p99_ms"]:>7.3f} {r["max_ms"]:>7.2f}'
+    return (f'{r["target"]:<6} {r["rate_hz"]:>6g} {r["sent"]:>6} {r["drops"]:>5} {lat} '
+            f'{r["cpu_percent"]:>6.1f} {r["rss_start_kib"] / 1024:>8.1f} '
+            f'{r["rss_growth_kib"]:>8}' + ('' if r['survived'] else '  DIED')
+            + (f'  UNMATCHED {r["unknown"]} answers: no latency' if r['unknown'] else '')
+            + (f'  ambiguous={r["ambiguous"]}' if r['ambiguous'] else ''))
 
 
 def main(argv=None):
@@ -318,6 +591,9 @@ def main(argv=None):
     parser.add_argument('--segments', type=int, default=4,
                         help='slices per rate, alternating relay and node (default 4)')
     parser.add_argument('--rates', type=float, nargs='+', default=[100.0, 500.0, 1000.0])
+    parser.add_argument('--fault-rate', type=float, default=0.0, metavar='HZ',
+                        help='thruster_faults messages a second, fresh s_i in [0.3, 1] each '
+                        '(default 0: none); adds the row node0, the node with them paused')
     parser.add_argument('--commands', type=int, default=64,
                         help='distinct commands cycled through (default 64)')
     parser.add_argument('--json', help='also write the figures to this file')
@@ -326,6 +602,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.relay:
         return run_relay()
+    if args.fault_rate < 0:
+        parser.error('--fault-rate must be >= 0')
     os.makedirs(args.log_dir, exist_ok=True)
     # The relay in the caller's domain (else a private one), the node in a private domain of its
     # own, held until this process exits (domain + 100 could exceed the 0..101 Fast DDS allows).
@@ -334,27 +612,37 @@ def main(argv=None):
     else:
         domain_id = PrivateDomain().acquire().domain_id
     node_domain = PrivateDomain(avoid=str(domain_id)).acquire().domain_id
-    taus, node_table, relay_table, regions = command_table(args.commands)
+    taus, regions = command_table(args.commands)
+    relay_answers = [tuple(relay_setpoints(t).tolist()) for t in taus]
+    fr = args.fault_rate
     print(f'{len(taus)} commands, allocator regions {regions}; domains {domain_id} (relay), '
           f'{node_domain} (node); {args.duration:g} s per rate and target in '
-          f'{args.segments} alternating slices', flush=True)
+          f'{args.segments} alternating slices'
+          + (f'; thruster_faults at {fr:g} Hz, s_i in [{FAULT_LOW:g}, 1] (seed {FAULT_SEED}), '
+             'node0 = the node with them paused' if fr else ''), flush=True)
     header = (f'{"target":<6} {"rate":>6} {"sent":>6} {"drops":>5} {"p50 ms":>7} '
               f'{"p99 ms":>7} {"max ms":>7} {"CPU %":>6} {"RSS MiB":>8} {"dRSS KiB":>8}')
     print(header, flush=True)
     targets = []
     results = []
+    diags = {}
     try:
-        targets.append(Target('relay', domain_id, args.log_dir))
-        targets.append(Target('node', node_domain, args.log_dir))
-        tables = {'relay': relay_table, 'node': node_table}
+        # Both drivers publish the same stream (the relay's to nobody): the same harness load.
+        relay = Target('relay', domain_id, args.log_dir, lambda key, k: relay_answers[key],
+                       FaultStream() if fr else None)
+        targets.append(relay)
+        stream = FaultStream() if fr else None
+        node = Target('node', node_domain, args.log_dir,
+                      NodeModel(taus, stream.states if fr else []), stream)
+        targets.append(node)
+        rows = [('relay', relay, fr), ('node', node, fr)] + ([('node0', node, 0.0)] if fr else [])
         for rate in args.rates:
-            for r in measure(targets, tables, rate, args.duration, args.segments, taus):
+            rate_results, diag = measure(rows, rate, args.duration, args.segments, taus)
+            for r in rate_results:
                 results.append(r)
-                print(f'{r["target"]:<6} {rate:>6g} {r["sent"]:>6} {r["drops"]:>5} '
-                      f'{r["p50_ms"]:>7.3f} {r["p99_ms"]:>7.3f} {r["max_ms"]:>7.2f} '
-                      f'{r["cpu_percent"]:>6.1f} {r["rss_start_kib"] / 1024:>8.1f} '
-                      f'{r["rss_growth_kib"]:>8}' + ('' if r['survived'] else '  DIED')
-                      + (f'  unknown={r["unknown"]}' if r['unknown'] else ''), flush=True)
+                print(row_line(r), flush=True)
+            if diag is not None:
+                diags[rate] = diagnostics_summary(diag)
     finally:
         for t in targets:
             t.close()
@@ -363,6 +651,10 @@ def main(argv=None):
     for rate in args.rates:
         relay = next(r for r in results if r['target'] == 'relay' and r['rate_hz'] == rate)
         node = next(r for r in results if r['target'] == 'node' and r['rate_hz'] == rate)
+        if relay['unknown'] or node['unknown']:
+            print(f'  {rate:>6g} Hz: answers that match no wrench: no ratios')
+            ok = False
+            continue
         ratio50 = node['p50_ms'] / relay['p50_ms']
         ratio99 = node['p99_ms'] / relay['p99_ms']
         verdict = ('meets' if ratio99 <= 1.5 else 'misses') + ' the 1.5x p99 target'
@@ -373,10 +665,55 @@ def main(argv=None):
         print(f'  {rate:>6g} Hz: p50 x{ratio50:.2f}, p99 x{ratio99:.2f} ({verdict}), '
               f'CPU x{node["cpu_percent"] / max(relay["cpu_percent"], 1e-9):.2f}, '
               f'drops {node["drops"]} vs {relay["drops"]}')
+    if fr:
+        ok = fault_report(args.rates, results, diags, fr) and ok
     if args.json:
         with open(args.json, 'w') as f:
-            json.dump(results, f, indent=2)
+            json.dump({'results': results, 'diagnostics': {str(k): v for k, v in diags.items()}}
+                      if fr else results, f, indent=2)
     return 0 if ok else 1
+
+
+def fault_report(rates, results, diags, fault_rate):
+    """Print what the fault stream costs the node (node against node0) and its diagnostics."""
+    print(f'\nfault stream at {fault_rate:g} Hz: node (stream on) / node0 (paused), same process:')
+    ok = True
+    for rate in rates:
+        node = next(r for r in results if r['target'] == 'node' and r['rate_hz'] == rate)
+        node0 = next(r for r in results if r['target'] == 'node0' and r['rate_hz'] == rate)
+        cost = node['cpu_percent'] - node0['cpu_percent']
+        line = f'  {rate:>6g} Hz: CPU {cost:+.1f} % of a core'
+        if fault_rate <= FAULT_CPU_TARGET_RATE:
+            met = cost < FAULT_CPU_TARGET
+            ok = ok and met
+            line += (f' ({"meets" if met else "misses"} issue 9\'s < {FAULT_CPU_TARGET:g} % '
+                     f'for {FAULT_CPU_TARGET_RATE:g} Hz)')
+        if node['unknown'] or node0['unknown']:
+            line += ', answers that match no wrench: no latency ratios'
+            ok = False
+        else:
+            line += (f', p50 x{node["p50_ms"] / node0["p50_ms"]:.2f}, '
+                     f'p99 x{node["p99_ms"] / node0["p99_ms"]:.2f}, faults behind at a wrench '
+                     f'p99 {node["faults_behind_p99"]:g} max {node["faults_behind_max"]}')
+        line += f', drops {node["drops"]} vs {node0["drops"]}'
+        if node['drops'] or node0['drops']:
+            line += ' (DROPS under the fault stream)'
+            ok = False
+        print(line)
+        d = diags.get(rate)
+        if d is None or 'error' in d:
+            print('          /diagnostics: ' + ('not read' if d is None else d['error']))
+            ok = False
+            continue
+        print(f'          /diagnostics over the rate: fault_state_changes '
+              f'{d["fault_state_changes"]} of {d["faults_sent"]} messages sent, '
+              f'fault_state_ms total {d["fault_state_ms_total"]:.3g} (mean '
+              f'{d["fault_state_ms_total"] / max(d["fault_state_changes"], 1):.3g}), last '
+              f'{d["fault_state_ms_last"]:.3g}, max {d["fault_state_ms_max_since_start"]:.3g} '
+              f'(since start); allocations {d["allocations"]} of {d["wrenches_sent"]} wrenches '
+              f'sent, {d["answers_received"]} answers received'
+              + ''.join(f', {k} {d[k]}' for k in REJECT_KEYS if d[k]))
+    return ok
 
 
 if __name__ == '__main__':
