@@ -325,8 +325,9 @@ class Driver:
             Int16MultiArray, 'thruster_setpoints',
             lambda m: self.received.append((time.perf_counter(), tuple(m.data))), 1000)
         self.diagnostics = None  # (stamp in s, {key: value}) of the last status
-        self.node.create_subscription(DiagnosticArray, ros_messages.DIAGNOSTICS_TOPIC,
-                                      self._on_diagnostics, ros_messages.OUTPUT_QOS)
+        if faults is not None:
+            self.node.create_subscription(DiagnosticArray, ros_messages.DIAGNOSTICS_TOPIC,
+                                          self._on_diagnostics, ros_messages.OUTPUT_QOS)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
 
