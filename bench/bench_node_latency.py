@@ -15,7 +15,9 @@ by walking the send sequence in order (ordered delivery); sends skipped are drop
 ``--fault-rate HZ`` adds what a fault detector that estimates thruster efficiency does: a
 second publisher in this process sends thruster_faults (Float64MultiArray, reliable +
 transient local like every fault publisher: messages.LATCHED_QOS) at HZ during every slice,
-each message fresh s_i in [0.3, 1] from a seeded RNG. The relay has no fault input and
+each message fresh s_i in [0.3, 1] from a seeded RNG, on a timer started with the wrenches'
+(at equal rates a fault message goes out beside every wrench, as from a detector in the
+controller's cycle: the wrench may wait for it). The relay has no fault input and
 ignores them; a third row, node0, is the same node process in slices of their own with the
 stream paused (the last state stays in force), the baseline of what the stream costs it. Per
 rate the node's /diagnostics are read before and after: fault-state changes and their cost,
