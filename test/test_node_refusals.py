@@ -137,3 +137,51 @@ def test_wrench_bytes_that_do_not_decode_are_refused_and_the_node_goes_on():
         assert node._stats.rejected_wrench == 1 and len(published) == 1
         assert published[0] == ros_messages.setpoints_cdr(
             node._allocator.allocate((0.5, 0.0, 0.0)).setpoints_list)
+
+
+class _Lines:
+    """Record what the node logs, per severity (the node's logger replaced)."""
+
+    def __init__(self):
+        self.lines = []
+
+    def __getattr__(self, severity):
+        return lambda message, **kwargs: self.lines.append((severity, message))
+
+
+def test_log_throttle_lets_one_line_per_key_and_period_through():
+    from hybrid_allocator_ros.node.throttle import LogThrottle
+    now = [100.0]
+    gate = LogThrottle(1.0, clock=lambda: now[0])
+    assert gate.due('a') and not gate.due('a') and gate.due('b')
+    now[0] += 0.99
+    assert not gate.due('a') and gate.due('a', period=0.5)
+    now[0] += 1.0
+    assert gate.due('a') and gate.due('b')
+
+
+def test_a_fault_estimate_and_a_flood_of_bad_wrenches_log_a_line_per_period_not_per_message(
+        monkeypatch):
+    """100 fresh s_i and 100 bad wrenches within a second: a line or two each, not 100.
+
+    rclpy's own throttle costs ~0.5 ms per call even when it suppresses the line, so the node
+    must not call its logger per message; a thruster lost is still logged at once.
+    """
+    with node_with([Parameter('input_timeout', Parameter.Type.DOUBLE, 0.0)],
+                   'refusals_flood') as node:
+        lines = _Lines()
+        monkeypatch.setattr(node, 'get_logger', lambda: lines)
+        rng = np.random.default_rng(5)
+        for s in rng.uniform(0.3, 1.0, (100, 4)):
+            node._on_faults_alone(Float64MultiArray(data=s.tolist()))
+        assert node._stats.fault_state_changes >= 100
+        info = [m for sev, m in lines.lines if sev == 'info']
+        assert 1 <= len(info) <= 2, info
+        node._on_faults_alone(Float64MultiArray(data=[0.0, 1.0, 1.0, 1.0]))
+        info = [m for sev, m in lines.lines if sev == 'info']
+        assert info[-1].startswith('thruster_faults: [0.0, 1.0, 1.0, 1.0]')
+        before = len(lines.lines)
+        for _ in range(100):
+            node._on_wrench_raw(b'\x00\x01')
+        assert node._stats.rejected_wrench == 100
+        assert 1 <= len(lines.lines) - before <= 2

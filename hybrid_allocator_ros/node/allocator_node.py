@@ -13,10 +13,12 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Wrench
+from hybrid_allocator_ros.allocation.geometry import DEAD_BOUND
 from hybrid_allocator_ros.node import diagnostics as ros_diagnostics
 from hybrid_allocator_ros.node import messages as ros_messages
 from hybrid_allocator_ros.node import parameters as ros_parameters
 from hybrid_allocator_ros.node import watchdog
+from hybrid_allocator_ros.node.throttle import LogThrottle
 from hybrid_allocator_ros.node.watchdog import Watchdog
 from hybrid_allocator_ros.process import interrupted
 import numpy as np
@@ -63,6 +65,7 @@ class HybridAllocatorNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self._message_bounds = None
         self._stats = ros_diagnostics.AllocationStats()
+        self._log_gate = LogThrottle(WARN_THROTTLE)
         self._pending = None
         self._allocator = None
         self._settings = None
@@ -292,9 +295,10 @@ class HybridAllocatorNode(Node):
     def _on_description(self, msg):
         if self._allocator is not None:
             if msg.data != self._description:
-                self.get_logger().warning(
-                    'robot_description changed: the thruster geometry stays the one in force '
-                    '(restart the node to take a new vehicle)', throttle_duration_sec=60.0)
+                if self._log_gate.due('description', 60.0):
+                    self.get_logger().warning(
+                        'robot_description changed: the thruster geometry stays the one in force '
+                        '(restart the node to take a new vehicle)')
             return
         try:
             self._configure(self._values(), msg.data)
@@ -370,8 +374,8 @@ class HybridAllocatorNode(Node):
             self._allocator.prepare()
         except Exception as exc:  # noqa: B902 - the node must outlive any input
             self._stats.internal_errors += 1
-            self.get_logger().error(f'building patterns ahead failed: {exc!r}',
-                                    throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('prepare'):
+                self.get_logger().error(f'building patterns ahead failed: {exc!r}')
 
     def _release_outputs(self):
         """Publish the outputs held back by batch_outputs: topic by topic, each in its order.
@@ -417,9 +421,10 @@ class HybridAllocatorNode(Node):
             msg = ros_messages.wrench_from_cdr(raw)
         except Exception as exc:  # noqa: B902 - rclpy's decoder raises assorted errors
             self._stats.rejected_wrench += 1
-            self.get_logger().warning(
-                f'rejected wrench_cmd ({self._stats.rejected_wrench} so far): {len(raw)} bytes '
-                f'that do not decode as a Wrench ({exc!r})', throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('undecodable_wrench'):
+                self.get_logger().warning(
+                    f'rejected wrench_cmd ({self._stats.rejected_wrench} so far): '
+                    f'{len(raw)} bytes that do not decode as a Wrench ({exc!r})')
             return
         self._on_wrench(msg)
 
@@ -428,8 +433,8 @@ class HybridAllocatorNode(Node):
         if self._allocator is None:
             # Still waiting for the URDF: no settings yet either.
             self._stats.rejected_wrench += 1
-            self.get_logger().warning(f'wrench_cmd refused: {self._awaiting}',
-                                      throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('wrench_before_vehicle'):
+                self.get_logger().warning(f'wrench_cmd refused: {self._awaiting}')
             return
         settings = self._settings
         try:
@@ -441,14 +446,14 @@ class HybridAllocatorNode(Node):
             u = list(result.u_list)
         except ValueError as exc:
             self._stats.rejected_wrench += 1
-            self.get_logger().warning(
-                f'rejected wrench_cmd ({self._stats.rejected_wrench} so far): {exc}',
-                throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('rejected_wrench'):
+                self.get_logger().warning(
+                    f'rejected wrench_cmd ({self._stats.rejected_wrench} so far): {exc}')
             return
         except Exception as exc:  # noqa: B902 - the node must outlive any input
             self._stats.internal_errors += 1
-            self.get_logger().error(f'allocation failed for {msg!r}: {exc!r}',
-                                    throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('allocation_failed'):
+                self.get_logger().error(f'allocation failed for {msg!r}: {exc!r}')
             return
         # Tuning outputs and forces only while someone listens: encoding and publishing them
         # costs about as much as the allocation itself.
@@ -459,9 +464,9 @@ class HybridAllocatorNode(Node):
                                               achieved)
         if problem is not None:
             self._stats.internal_errors += 1
-            self.get_logger().error(
-                f'allocator returned {problem} for tau={tau!r}: not published',
-                throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('bad_output'):
+                self.get_logger().error(
+                    f'allocator returned {problem} for tau={tau!r}: not published')
             return
         if settings.output_index is not None:
             setpoints = settings.to_output(setpoints)
@@ -511,9 +516,9 @@ class HybridAllocatorNode(Node):
             # Before the URDF, n is unknown: the last message (a latched one is never sent
             # again) is kept and applied as soon as the geometry is in force.
             self._early_faults = msg
-            self.get_logger().warning(
-                f'thruster_faults held until the vehicle is known: {self._awaiting}',
-                throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('faults_before_vehicle'):
+                self.get_logger().warning(
+                    f'thruster_faults held until the vehicle is known: {self._awaiting}')
             return
         try:
             bounds = ros_messages.parse_fault_bounds(msg, self._n)
@@ -524,13 +529,19 @@ class HybridAllocatorNode(Node):
             self._put_in_force(in_force)
         except ValueError as exc:
             self._stats.rejected_faults += 1
-            self.get_logger().warning(
-                f'rejected thruster_faults ({self._stats.rejected_faults} so far): {exc}',
-                throttle_duration_sec=WARN_THROTTLE)
+            if self._log_gate.due('rejected_faults'):
+                self.get_logger().warning(
+                    f'rejected thruster_faults ({self._stats.rejected_faults} so far): {exc}')
         else:
-            if self._message_bounds is None or not np.array_equal(bounds, self._message_bounds):
-                self.get_logger().info(f'thruster_faults: {bounds.tolist()}, in force '
-                                       f'{self._allocator.fault_bounds.tolist()}')
+            last = self._message_bounds
+            if last is None or not np.array_equal(bounds, last):
+                # A thruster lost or back at once; a fault estimate's changing s_i (a new
+                # state every message) at most once per WARN_THROTTLE: one line per message
+                # would cost more than the state itself.
+                if last is None or not np.array_equal(bounds > DEAD_BOUND, last > DEAD_BOUND) \
+                        or self._log_gate.due('fault_bounds'):
+                    self.get_logger().info(f'thruster_faults: {bounds.tolist()}, in force '
+                                           f'{self._allocator.fault_bounds.tolist()}')
             self._message_bounds = bounds
         # Echoed for every fault message, accepted or not: the bag replay tool waits for this
         # before it sends the next wrench, which makes the cross-topic order deterministic.
