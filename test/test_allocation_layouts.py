@@ -951,6 +951,23 @@ def test_prepare_of_a_fresh_allocator_starts_at_rest_and_completes(W_v):
     assert alloc._warm is None and alloc.prepare() == 0
 
 
+def test_prepare_with_no_budget_builds_nothing():
+    """prepare(max_patterns=0) builds no rows (at most its budget), and leaves the rest to later.
+
+    Fails if the budget is tested only after a pattern was built: then 0 is never reached and
+    the whole neighbourhood (145 patterns for n = 6) is built in the one call.
+    """
+    rng = np.random.default_rng(257)
+    B, u_min = layout(6, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    alloc.allocate(0.3 * np.abs(B).sum(axis=1))
+    st = alloc._state
+    before = st.rows_built()
+    assert alloc.prepare(max_patterns=0) == 0 and alloc.prepare(max_patterns=-1) == 0
+    assert st.rows_built() == before
+    assert alloc.prepare(max_patterns=1) == 1 and st.rows_built() == before + 1
+
+
 @pytest.mark.parametrize('n', [3, 4, 6])
 def test_around_lists_each_pattern_within_two_thrusters_once_nearest_first(n):
     """_around: one-thruster changes on the own side, the key and those on the other, then two."""

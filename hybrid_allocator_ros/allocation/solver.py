@@ -595,7 +595,9 @@ class FaultState:
         """
         side = inside or self._identity_W
         done = self._prepared_in if inside else self._prepared_out
-        if not key or key in done:
+        # The budget is tested after each build (a candidate taken from the cursor is built):
+        # none at all is refused here, or the loop below would never stop short.
+        if not key or key in done or budget < 1:
             return 0
         cursors = self._cursors
         around = cursors.get((key, side))
