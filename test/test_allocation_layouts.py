@@ -951,6 +951,33 @@ def test_prepare_of_a_fresh_allocator_starts_at_rest_and_completes(W_v):
     assert alloc._warm is None and alloc.prepare() == 0
 
 
+def test_prepare_allocates_no_tau_but_the_last_one():
+    """prepare() with no warm start allocates the tau before a fault change, never an older one.
+
+    In truncation mode a call outside Phi leaves no warm start. prepare() then has no tau to
+    carry (no fault change since a warm start): fails if the construction's tau = 0 (or a tau
+    carried earlier) is allocated instead, a full solve of a tau the vehicle left long ago.
+    """
+    rng = np.random.default_rng(263)
+    B, u_min = layout(4, rng)
+    inside, outside = B @ (-0.3 * u_min), 3.0 * np.abs(B).sum(axis=1)
+    s = [1.0, 0.5, 1.0, 1.0]
+    alloc = HybridAllocator(B=B, u_min=u_min, mode='truncation')
+    alloc.allocate(inside)
+    alloc.prepare()
+    assert alloc.allocate(outside).region == 'outside' and alloc._warm is None
+    assert alloc.prepare() == 0 and alloc._warm is None
+    # A fault change carries the last warm start's tau: allocated again, in the new state.
+    alloc.allocate(inside)
+    alloc.set_fault_bounds(s)
+    assert alloc._warm is None
+    alloc.prepare()
+    assert alloc._warm is not None
+    np.testing.assert_array_equal(alloc._warm[0],
+                                  HybridAllocator(B=B, u_min=u_min, fault_bounds=s,
+                                                  mode='truncation').allocate(inside).u)
+
+
 def test_prepare_with_no_budget_builds_nothing():
     """prepare(max_patterns=0) builds no rows (at most its budget), and leaves the rest to later.
 

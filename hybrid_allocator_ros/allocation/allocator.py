@@ -340,6 +340,10 @@ class HybridAllocator:
             warm = self._warm
             if warm is None:
                 return built
+        else:
+            # A warm start of its own: a tau carried from before it (the construction's, one
+            # carried to an earlier state) is stale, and set_fault_bounds takes this one's.
+            self._carry = None
         return built + self._state.prepare(warm[1], not warm[2], max_patterns)
 
     # -- allocation ------------------------------------------------------------------------
