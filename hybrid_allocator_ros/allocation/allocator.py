@@ -323,8 +323,11 @@ class HybridAllocator:
         With no warm start, after a change of fault state (which drops it), the last call's
         tau is first allocated again in the new state (before the first call: tau = 0), so
         that the next call starts warm, from rows already built, instead of with the full
-        solve (two to seven first uses, 25-80 us). Results are the same with or without it:
-        a warm start only chooses where the exact certification starts.
+        solve (two to seven first uses, 25-80 us). Results are the same with or without it,
+        to round-off: a warm start only chooses where the exact certification starts, but
+        where the cold call would end in the exhaustive step (SVD rows) the warm one may
+        certify with the closed form's rows, which differ in the last bits (u up to 1.5e-14
+        apart in 12 of 1.87 million fuzzed calls; setpoints the same).
         """
         warm = self._warm
         built = 0
