@@ -371,7 +371,11 @@ def test_diagnostics_count_fault_state_changes_and_their_cost():
     stats.record_build(0.004)
     stats.record_fault_state(0.002)
     stats.record_fault_state(0.001)
+    stats.record_fault_message(0.005)
+    stats.record_fault_message(0.0025)
     values = {kv.key: kv.value for kv in status_of(stats, 20).values}
+    assert values['fault_messages'] == '2' and values['fault_message_ms_max'] == '5'
+    assert values['fault_message_ms_total'] == '7.5'
     assert values['fault_state_changes'] == '2'
     assert values['fault_state_ms_last'] == '1' and values['fault_state_ms_max'] == '2'
     assert values['fault_state_ms_total'] == '3'

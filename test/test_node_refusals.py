@@ -175,6 +175,9 @@ def test_a_fault_estimate_and_a_flood_of_bad_wrenches_log_a_line_per_period_not_
         for s in rng.uniform(0.3, 1.0, (100, 4)):
             node._on_faults_alone(Float64MultiArray(data=s.tolist()))
         assert node._stats.fault_state_changes >= 100
+        # Each message timed whole (parsing, state, log, echo, idle work): at least its state.
+        assert node._stats.fault_messages == 100
+        assert node._stats.fault_message_seconds_total >= node._stats.fault_state_seconds_total
         info = [m for sev, m in lines.lines if sev == 'info']
         assert 1 <= len(info) <= 2, info
         node._on_faults_alone(Float64MultiArray(data=[0.0, 1.0, 1.0, 1.0]))

@@ -508,8 +508,10 @@ class HybridAllocatorNode(Node):
 
     def _on_faults_alone(self, msg):
         """Take a fault message that came in a wake-up of its own, then do the idle work."""
+        start = time.perf_counter()
         self._on_faults(msg)
         self._prepare_ahead()
+        self._stats.record_fault_message(time.perf_counter() - start)
 
     def _on_faults(self, msg):
         if self._allocator is None:

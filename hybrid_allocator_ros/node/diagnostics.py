@@ -28,6 +28,9 @@ class AllocationStats:
         self.fault_state_seconds_total = 0.0
         self.fault_state_seconds_max = 0.0
         self.fault_state_seconds_last = 0.0
+        self.fault_messages = 0
+        self.fault_message_seconds_total = 0.0
+        self.fault_message_seconds_max = 0.0
         self.allocator_builds = 0
         self.allocator_build_seconds_last = 0.0
         self._reported_rejects = 0
@@ -47,6 +50,17 @@ class AllocationStats:
         self.fault_state_seconds_last = seconds
         if seconds > self.fault_state_seconds_max:
             self.fault_state_seconds_max = seconds
+
+    def record_fault_message(self, seconds):
+        """Count one fault message taken in a wake-up of its own and the node's time on it.
+
+        All of it: parsing, the state (``record_fault_state``), the log, the echo and the idle
+        work after it (the executor's own wake-up is not the node's to time).
+        """
+        self.fault_messages += 1
+        self.fault_message_seconds_total += seconds
+        if seconds > self.fault_message_seconds_max:
+            self.fault_message_seconds_max = seconds
 
     def record_build(self, seconds):
         """Count one allocator built from scratch (start-up, epsilon, W_v, geometry)."""
@@ -142,6 +156,9 @@ class AllocationStats:
             ('fault_state_ms_last', f'{1e3 * self.fault_state_seconds_last:.3g}'),
             ('fault_state_ms_max', f'{1e3 * self.fault_state_seconds_max:.3g}'),
             ('fault_state_ms_total', f'{1e3 * self.fault_state_seconds_total:.3g}'),
+            ('fault_messages', str(self.fault_messages)),
+            ('fault_message_ms_max', f'{1e3 * self.fault_message_seconds_max:.3g}'),
+            ('fault_message_ms_total', f'{1e3 * self.fault_message_seconds_total:.3g}'),
             ('allocator_builds', str(self.allocator_builds)),
             ('allocator_build_ms_last', f'{1e3 * self.allocator_build_seconds_last:.3g}'),
         ]
