@@ -568,6 +568,8 @@ def diagnostics_summary(diag):
         'fault_state_ms_total': delta('fault_state_ms_total', float),
         'fault_state_ms_last': float(after['fault_state_ms_last']),
         'fault_state_ms_max_since_start': float(after['fault_state_ms_max']),
+        'fault_messages': delta('fault_messages'),
+        'fault_message_ms_total': delta('fault_message_ms_total', float),
         'rejected_wrench': delta('rejected_wrench'), 'rejected_faults': delta('rejected_faults'),
         'internal_errors': delta('internal_errors'),
     }
@@ -713,8 +715,10 @@ def fault_report(rates, results, diags, fault_rate):
               f'fault_state_ms total {d["fault_state_ms_total"]:.3g} (mean '
               f'{d["fault_state_ms_total"] / max(d["fault_state_changes"], 1):.3g}), last '
               f'{d["fault_state_ms_last"]:.3g}, max {d["fault_state_ms_max_since_start"]:.3g} '
-              f'(since start); allocations {d["allocations"]} of {d["wrenches_sent"]} wrenches '
-              f'sent, {d["answers_received"]} answers received'
+              f'(since start); the whole fault message (in its own wake-up) mean '
+              f'{d["fault_message_ms_total"] / max(d["fault_messages"], 1):.3g} ms over '
+              f'{d["fault_messages"]}; allocations {d["allocations"]} of {d["wrenches_sent"]} '
+              f'wrenches sent, {d["answers_received"]} answers received'
               + ''.join(f', {k} {d[k]}' for k in REJECT_KEYS if d[k]))
     return ok
 
