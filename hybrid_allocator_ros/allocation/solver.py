@@ -698,15 +698,16 @@ class FaultState:
 
         The common call of a smooth command (warm start, rank 3, the least-squares mode): no
         pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet, c,
-        spans): c the pattern's coefficient rows on its side (or None), spans True when its
-        free set is known to span R^3 (else None). The rows side needs no gauge either:
+        spans, tau): c the pattern's coefficient rows on its side (or None), spans True when
+        its free set is known to span R^3 (else None). The rows side needs no gauge either:
         outside Phi (``outer``: certified with the W_v rows) one facet value beyond
         1 + TOL_NEAR proves tau still clearly outside, since the gauge is the largest facet
-        value (when the warm facet no longer does, the gauge itself is asked); inside, a
-        certified pattern whose free set spans R^3 and whose free thrusters needed no
-        clipping puts tau in Phi (to round-off). When the warm pattern fails, the
+        value; inside, a certified pattern whose free set spans R^3 and whose free thrusters
+        needed no clipping puts tau in Phi (to round-off). When the warm pattern fails, the
         one its update proposes (the neighbour a smooth command moves to) is certified next,
-        with the same rows.
+        with the same rows. Where tau crosses dPhi the gauge is asked (solve's own test of
+        the side): clearly outside, the pattern goes on with the W_v rows; come in from
+        outside, see ``_entering``.
 
         Returns (u, key, inside, c, f) when certified (c: key's rows, for the next warm start;
         f: outside, the facet that proves it, else None); else (None, proposal, side, None, f)
