@@ -8,15 +8,16 @@
 """
 
 from . import codegen
-from .allocator import AllocationResult, check_fault_bounds, HybridAllocator, MODES
+from .allocator import (AllocationResult, check_fault_bounds, fault_bounds_list, HybridAllocator,
+                        MODES)
 from .geometry import (attainable_halfspaces, attainable_volume, DEFAULT_B, fault_weights,
                        manoeuvrability, polytope_faces, polytope_volume, pseudoinverse_halfspaces,
                        pseudoinverse_region_volume, weighted_pseudoinverse, zonotope_facets)
 from .output import OutputStage
 
 __all__ = [
-    'AllocationResult', 'check_fault_bounds', 'DEFAULT_B', 'codegen', 'HybridAllocator',
-    'MODES', 'OutputStage',
+    'AllocationResult', 'check_fault_bounds', 'DEFAULT_B', 'codegen', 'fault_bounds_list',
+    'HybridAllocator', 'MODES', 'OutputStage',
     'attainable_halfspaces', 'attainable_volume', 'fault_weights', 'manoeuvrability',
     'polytope_faces', 'polytope_volume', 'pseudoinverse_halfspaces',
     'pseudoinverse_region_volume', 'weighted_pseudoinverse', 'zonotope_facets',

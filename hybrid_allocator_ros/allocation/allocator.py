@@ -1,5 +1,6 @@
 """HybridAllocator: the public face of the allocation core (no rclpy here)."""
 
+from array import array
 from collections import OrderedDict
 import copy
 import math
@@ -278,12 +279,18 @@ class HybridAllocator:
             self._warm = None
         self._state = state
         self._fault_bounds = s
+        self._fault_key = key
         self._alive = tuple(x > DEAD_BOUND for x in sl)
 
     @property
     def fault_bounds(self):
         """Return the fault bounds s_i in force (a copy)."""
         return self._fault_bounds.copy()
+
+    @property
+    def fault_bounds_tuple(self):
+        """Return the fault bounds s_i in force as a tuple of Python floats (no NumPy)."""
+        return self._fault_key
 
     @property
     def manoeuvrability(self):
@@ -531,7 +538,29 @@ def check_fault_bounds(fault_bounds, n):
     if s.shape != (n,):
         raise ValueError(f'fault_bounds must be {n} values (one per thruster), got shape '
                          f'{s.shape}: {fault_bounds!r}')
-    # In Python floats: n comparisons cost less than NumPy's calls (a fault estimate's cost).
-    if not all(0.0 <= x <= 1.0 for x in s.tolist()):       # NaN fails both
-        raise ValueError(f'fault_bounds must be in [0, 1] each, got {s.tolist()}')
+    _check_unit_range(s.tolist())
     return s
+
+
+def fault_bounds_list(fault_bounds, n):
+    """Return fault bounds s_i as a list of Python floats; the checks of ``check_fault_bounds``.
+
+    For a fault message's array of doubles (``array.array('d')``, a list of floats): no NumPy
+    call at all, where a 100 Hz fault estimate pays for each one in a cold cache; anything
+    else goes through ``check_fault_bounds`` itself.
+    """
+    if type(fault_bounds) is array and fault_bounds.typecode == 'd' and len(fault_bounds) == n:
+        s = fault_bounds.tolist()
+    elif type(fault_bounds) is list and len(fault_bounds) == n and \
+            all(type(x) is float for x in fault_bounds):
+        s = list(fault_bounds)
+    else:
+        return check_fault_bounds(fault_bounds, n).tolist()
+    _check_unit_range(s)
+    return s
+
+
+def _check_unit_range(s):
+    # In Python floats: n comparisons cost less than NumPy's calls (a fault estimate's cost).
+    if not all(0.0 <= x <= 1.0 for x in s):       # NaN fails both
+        raise ValueError(f'fault_bounds must be in [0, 1] each, got {s}')

@@ -21,7 +21,6 @@ from hybrid_allocator_ros.node import watchdog
 from hybrid_allocator_ros.node.throttle import LogThrottle
 from hybrid_allocator_ros.node.watchdog import Watchdog
 from hybrid_allocator_ros.process import interrupted
-import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.clock import Clock
@@ -271,16 +270,17 @@ class HybridAllocatorNode(Node):
         self._prepare_ahead()
 
     def _settings_bounds(self):
-        """Return the fault_bounds parameter in force (cached: fault messages come at 100 Hz)."""
+        """Return the fault_bounds parameter in force, Python floats (cached: 100 Hz messages)."""
         cached = getattr(self, '_parameter_bounds', None)
         if cached is None or cached[0] is not self._settings:
             bounds = ros_parameters.fault_bounds_in_force(self._values(), None, self._n)
-            cached = self._parameter_bounds = (self._settings, bounds)
+            cached = self._parameter_bounds = (self._settings, bounds.tolist())
         return cached[1]
 
     def _put_in_force(self, bounds):
         """Put fault bounds in force when they differ from those in force (timed, counted)."""
-        if np.array_equal(bounds, self._allocator.fault_bounds):
+        # As Python floats: a fault estimate pays for every NumPy call in a cold cache.
+        if tuple(float(x) for x in bounds) == self._allocator.fault_bounds_tuple:
             return
         start = time.perf_counter()
         self._allocator.set_fault_bounds(bounds)
@@ -524,8 +524,9 @@ class HybridAllocatorNode(Node):
             return
         try:
             bounds = ros_messages.parse_fault_bounds(msg, self._n)
-            # The parameter side was validated when it was set: only the minimum is new.
-            in_force = np.minimum(self._settings_bounds(), bounds)
+            # The parameter side was validated when it was set: only the minimum is new
+            # (ros_parameters.fault_bounds_in_force's, in Python floats; neither has a NaN).
+            in_force = [m if m < p else p for m, p in zip(bounds, self._settings_bounds())]
             # The core may refuse a state it cannot allocate exactly (its conditioning):
             # then the state in force is kept, and the message counts as rejected.
             self._put_in_force(in_force)
@@ -536,14 +537,14 @@ class HybridAllocatorNode(Node):
                     f'rejected thruster_faults ({self._stats.rejected_faults} so far): {exc}')
         else:
             last = self._message_bounds
-            if last is None or not np.array_equal(bounds, last):
+            if last is None or bounds != last:
                 # A thruster lost or back at once; a fault estimate's changing s_i (a new
                 # state every message) at most once per WARN_THROTTLE: one line per message
                 # would cost more than the state itself.
-                if last is None or not np.array_equal(bounds > DEAD_BOUND, last > DEAD_BOUND) \
-                        or self._log_gate.due('fault_bounds'):
-                    self.get_logger().info(f'thruster_faults: {bounds.tolist()}, in force '
-                                           f'{self._allocator.fault_bounds.tolist()}')
+                if last is None or [x > DEAD_BOUND for x in bounds] != \
+                        [x > DEAD_BOUND for x in last] or self._log_gate.due('fault_bounds'):
+                    self.get_logger().info(f'thruster_faults: {bounds}, in force '
+                                           f'{list(self._allocator.fault_bounds_tuple)}')
             self._message_bounds = bounds
         # Echoed for every fault message, accepted or not: the bag replay tool waits for this
         # before it sends the next wrench, which makes the cross-topic order deterministic.
@@ -553,7 +554,7 @@ class HybridAllocatorNode(Node):
 
     def _publish_in_force(self):
         self._in_force_pub.publish(
-            ros_messages.thruster_array_cdr(self._allocator.fault_bounds.tolist()))
+            ros_messages.thruster_array_cdr(self._allocator.fault_bounds_tuple))
 
     def _watchdog_retime(self, timeout):
         self._watchdog.set_timeout(timeout)

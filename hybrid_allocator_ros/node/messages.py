@@ -11,7 +11,7 @@ import struct
 from typing import NamedTuple
 
 from geometry_msgs.msg import Wrench
-from hybrid_allocator_ros.allocation import check_fault_bounds
+from hybrid_allocator_ros.allocation import fault_bounds_list
 from rclpy.qos import DurabilityPolicy
 from rclpy.qos import HistoryPolicy
 from rclpy.qos import QoSProfile
@@ -141,13 +141,13 @@ def output_problem(setpoints, u, n, full_scale, achieved=None):
 
 
 def parse_fault_bounds(msg, n):
-    """Return the s_i of a std_msgs/Float64MultiArray fault message as a numpy array.
+    """Return the s_i of a std_msgs/Float64MultiArray fault message as a list of floats.
 
     Raises ValueError unless it holds exactly ``n`` finite values in [0, 1]: the core's own
-    check of fault bounds (``allocation.check_fault_bounds``), named for the topic.
+    check of fault bounds (``allocation.fault_bounds_list``), named for the topic.
     """
     try:
-        return check_fault_bounds(msg.data, n)
+        return fault_bounds_list(msg.data, n)
     except ValueError as e:
         raise ValueError(f'thruster_faults: {e}') from None
 
