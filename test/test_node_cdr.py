@@ -231,3 +231,67 @@ def test_wrench_from_cdr_reads_what_rclpy_reads():
     assert rm.unpack_wrench_cdr(rm.CDR_LE + bytes(40)) is None
     with pytest.raises(Exception):  # noqa: B017 - rclpy's decoder raises its own error types
         rm.wrench_from_cdr(rm.CDR_LE + bytes(20))
+
+
+def _bit_list(values):
+    return [struct.pack('<d', float(v)) for v in values]
+
+
+def _bounds_or_error(fn, *args):
+    try:
+        return _bit_list(fn(*args))
+    except ValueError as exc:
+        return str(exc)
+
+
+@pytest.mark.parametrize('n', [0, 1, 3, 4, 6])
+def test_fault_bounds_from_cdr_reads_what_rclpy_reads(n):
+    """thruster_faults bytes: the data unpacked directly, else rclpy decodes; checks alike.
+
+    Every layout (labels of each length mod 8, two dimensions, a data offset), values in and
+    out of [0, 1], the wire's bytes (ours), rclpy's serialiser's and big-endian ones: the
+    fast path reads the data rclpy's decoder reads, bit for bit, or declines (None); the
+    result or refusal is parse_fault_bounds' of the typed message.
+    """
+    fast = 0
+    values = [0.0, -0.0, 1.0, 0.25, 5e-324, 1.0 - 2 ** -53, 0.7, 1.5, -0.1]
+    for dims, data_offset in itertools.product(dims_cases(), (0, 1)):
+        for start in range(0, len(values), 2):
+            data = (values * 2)[start:start + n]
+            typed = Float64MultiArray(layout=layout(dims, data_offset), data=array('d', data))
+            big = bytes(bagio.TYPESTORE.serialize_cdr(bagio.TYPESTORE.types[bagio.FLOAT64_ARRAY](
+                layout=bagio.TYPESTORE.types['std_msgs/msg/MultiArrayLayout'](
+                    dim=[bagio.TYPESTORE.types['std_msgs/msg/MultiArrayDimension'](
+                        label=lb, size=sz, stride=st) for lb, sz, st in dims],
+                    data_offset=data_offset),
+                data=np.asarray(data, dtype=np.float64)), bagio.FLOAT64_ARRAY,
+                little_endian=False))
+            for raw in (rm.float64_multiarray_cdr(data, dims, data_offset),
+                        serialize_message(typed), big):
+                back = deserialize_message(raw, Float64MultiArray)
+                got = rm.unpack_float64_multiarray_data(raw)
+                if got is not None:
+                    fast += 1
+                    assert _bit_list(got) == _bit_list(back.data), (dims, data, raw.hex())
+                want = _bounds_or_error(rm.parse_fault_bounds, back, len(data))
+                assert _bounds_or_error(rm.fault_bounds_from_cdr, raw, len(data)) == want
+            assert rm.unpack_float64_multiarray_data(big) is None
+            assert rm.unpack_float64_multiarray_data(rm.float64_multiarray_cdr(
+                data, dims, data_offset)) is not None
+    assert fast > 0
+
+
+def test_fault_bounds_from_cdr_refuses_damaged_bytes_with_a_value_error():
+    """Truncated or foreign bytes: a ValueError naming the topic, nothing else.
+
+    Trailing bytes are not the fast path's (None) but rclpy's decoder reads the message.
+    """
+    good = rm.thruster_array_cdr([1.0, 0.5, 1.0, 1.0])
+    assert rm.fault_bounds_from_cdr(good, 4) == [1.0, 0.5, 1.0, 1.0]
+    assert rm.unpack_float64_multiarray_data(good + bytes(8)) is None
+    assert rm.fault_bounds_from_cdr(good + bytes(8), 4) == [1.0, 0.5, 1.0, 1.0]
+    for raw in (good[:-1], good[:9], b'', b'\x00\x01', rm.CDR_LE + b'\xff\xff\xff\xff',
+                rm.wrench_cdr(1.0, 2.0)):
+        assert rm.unpack_float64_multiarray_data(raw) is None
+        with pytest.raises(ValueError, match='thruster_faults'):
+            rm.fault_bounds_from_cdr(raw, 4)

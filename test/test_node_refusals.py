@@ -13,6 +13,7 @@ import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 from std_msgs.msg import String
@@ -20,6 +21,11 @@ from std_msgs.msg import String
 #: A fault state of six_thruster.yaml that the core refuses: thrusters 0, 1 and 4 nearly dead
 #: leave a free set whose condition number (after the eq. 23 weights) is above solver.COND_MAX.
 REFUSED = [2.83e-9, 1.0, 1.54e-5, 4.52e-9, 6.4e-4, 0.0488]
+
+
+def faults_cdr(values):
+    """Return a thruster_faults message as the node's subscription delivers it (CDR bytes)."""
+    return serialize_message(Float64MultiArray(data=values))
 
 
 @contextlib.contextmanager
@@ -58,10 +64,10 @@ def test_the_core_refuses_this_fault_state():
 
 def test_a_refused_fault_message_is_counted_and_the_state_kept():
     with node_with(vehicle_overrides('six_thruster'), 'refusals_msg') as node:
-        node._on_faults(Float64MultiArray(data=[1.0, 0.5, 1.0, 1.0, 1.0, 1.0]))
+        node._on_faults(faults_cdr([1.0, 0.5, 1.0, 1.0, 1.0, 1.0]))
         assert node._allocator.fault_bounds.tolist() == [1.0, 0.5, 1.0, 1.0, 1.0, 1.0]
         before = node._stats.rejected_faults
-        node._on_faults(Float64MultiArray(data=REFUSED))       # must not raise
+        node._on_faults(faults_cdr(REFUSED))       # must not raise
         assert node._stats.rejected_faults == before + 1
         assert node._allocator.fault_bounds.tolist() == [1.0, 0.5, 1.0, 1.0, 1.0, 1.0]
         # And the node still allocates, as the core does in the state kept.
@@ -86,11 +92,11 @@ def test_parameter_bounds_cache_follows_a_parameter_set():
     # Fault messages use the fault_bounds parameter cached per settings object: a new set
     # must be seen by the next message.
     with node_with([], 'refusals_cache') as node:
-        node._on_faults(Float64MultiArray(data=[1.0, 1.0, 0.5, 1.0]))
+        node._on_faults(faults_cdr([1.0, 1.0, 0.5, 1.0]))
         assert node._allocator.fault_bounds.tolist() == [1.0, 1.0, 0.5, 1.0]
         assert node.set_parameters([Parameter('fault_bounds', value=[0.25, 1.0, 1.0, 1.0])])[
             0].successful
-        node._on_faults(Float64MultiArray(data=[1.0, 1.0, 0.5, 1.0]))
+        node._on_faults(faults_cdr([1.0, 1.0, 0.5, 1.0]))
         assert node._allocator.fault_bounds.tolist() == [0.25, 1.0, 0.5, 1.0]
 
 
@@ -105,7 +111,7 @@ def test_before_the_urdf_wrenches_are_refused_and_faults_held():
         assert node._allocator is None
         node._on_wrench(Wrench())                                   # must not raise
         assert node._stats.rejected_wrench == 1
-        node._on_faults(Float64MultiArray(data=[1.0, 0.0, 1.0, 1.0]))
+        node._on_faults(faults_cdr([1.0, 0.0, 1.0, 1.0]))
         node._on_description(String(data=xml()))
         assert node._allocator is not None
         # The fault message held before the URDF is in force now.
@@ -116,7 +122,7 @@ def test_before_the_urdf_wrenches_are_refused_and_faults_held():
 def test_core_accepts_the_default_paper_x():
     # Guard: the cached parameter bounds equal the parameter itself on the default node.
     with node_with([], 'refusals_default') as node:
-        assert node._settings_bounds().tolist() == [1.0] * 4
+        assert node._settings_bounds() == [1.0] * 4
         assert node._allocator.allocate((0.5, 0.0, 0.0)).setpoints.tolist() == \
             HybridAllocator().allocate((0.5, 0.0, 0.0)).setpoints.tolist()
 
@@ -173,14 +179,14 @@ def test_a_fault_estimate_and_a_flood_of_bad_wrenches_log_a_line_per_period_not_
         monkeypatch.setattr(node, 'get_logger', lambda: lines)
         rng = np.random.default_rng(5)
         for s in rng.uniform(0.3, 1.0, (100, 4)):
-            node._on_faults_alone(Float64MultiArray(data=s.tolist()))
+            node._on_faults_alone(faults_cdr(s.tolist()))
         assert node._stats.fault_state_changes >= 100
         # Each message timed whole (parsing, state, log, echo, idle work): at least its state.
         assert node._stats.fault_messages == 100
         assert node._stats.fault_message_seconds_total >= node._stats.fault_state_seconds_total
         info = [m for sev, m in lines.lines if sev == 'info']
         assert 1 <= len(info) <= 2, info
-        node._on_faults_alone(Float64MultiArray(data=[0.0, 1.0, 1.0, 1.0]))
+        node._on_faults_alone(faults_cdr([0.0, 1.0, 1.0, 1.0]))
         info = [m for sev, m in lines.lines if sev == 'info']
         assert info[-1].startswith('thruster_faults: [0.0, 1.0, 1.0, 1.0]')
         before = len(lines.lines)

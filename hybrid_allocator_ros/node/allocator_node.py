@@ -131,9 +131,11 @@ class HybridAllocatorNode(Node):
         wrench_sub = self.create_subscription(
             Wrench, ros_messages.WRENCH_TOPIC, self._on_wrench_queued, ros_messages.WRENCH_QOS,
             qos_overriding_options=qos_options, raw=True)
+        # As CDR bytes too (ros_messages.fault_bounds_from_cdr): a typed take costs a 100 Hz
+        # fault estimate more than its parsing and checks.
         faults_sub = self.create_subscription(
             Float64MultiArray, ros_messages.FAULTS_TOPIC, self._on_faults_alone,
-            ros_messages.FAULTS_SUB_QOS)
+            ros_messages.FAULTS_SUB_QOS, raw=True)
         self._takers = _takers(wrench_sub, faults_sub)
         if self._awaiting:
             self._description_sub = self.create_subscription(
@@ -513,17 +515,18 @@ class HybridAllocatorNode(Node):
         self._prepare_ahead()
         self._stats.record_fault_message(time.perf_counter() - start)
 
-    def _on_faults(self, msg):
+    def _on_faults(self, raw):
+        """Put a thruster_faults message (CDR bytes) in force, or reject it; echo the state."""
         if self._allocator is None:
             # Before the URDF, n is unknown: the last message (a latched one is never sent
             # again) is kept and applied as soon as the geometry is in force.
-            self._early_faults = msg
+            self._early_faults = raw
             if self._log_gate.due('faults_before_vehicle'):
                 self.get_logger().warning(
                     f'thruster_faults held until the vehicle is known: {self._awaiting}')
             return
         try:
-            bounds = ros_messages.parse_fault_bounds(msg, self._n)
+            bounds = ros_messages.fault_bounds_from_cdr(raw, self._n)
             # The parameter side was validated when it was set: only the minimum is new
             # (ros_parameters.fault_bounds_in_force's, in Python floats; neither has a NaN).
             in_force = [m if m < p else p for m, p in zip(bounds, self._settings_bounds())]

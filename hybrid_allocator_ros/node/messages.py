@@ -152,6 +152,26 @@ def parse_fault_bounds(msg, n):
         raise ValueError(f'thruster_faults: {e}') from None
 
 
+def fault_bounds_from_cdr(raw, n):
+    """Return the s_i of a thruster_faults message from its CDR bytes, as ``parse_fault_bounds``.
+
+    Raises ValueError for bytes that are no Float64MultiArray as for a message that holds no
+    valid fault bounds (both named for the topic).
+    """
+    data = unpack_float64_multiarray_data(raw)
+    if data is None:
+        from rclpy.serialization import deserialize_message
+        try:
+            data = deserialize_message(raw, Float64MultiArray).data
+        except Exception as exc:  # noqa: B902 - rclpy's decoder raises assorted errors
+            raise ValueError(f'thruster_faults: {len(raw)} bytes that do not decode as a '
+                             f'Float64MultiArray ({exc!r})') from None
+    try:
+        return fault_bounds_list(data, n)
+    except ValueError as e:
+        raise ValueError(f'thruster_faults: {e}') from None
+
+
 def thruster_layout(n):
     """Return the labelled one-dimensional MultiArrayLayout of an n-thruster array."""
     return MultiArrayLayout(
@@ -266,6 +286,39 @@ def unpack_wrench_cdr(raw):
         return None
     fx, fy, fz, tx, ty, tz = _WRENCH_FROM_CDR.unpack(raw)
     return WrenchFields(Vector3Fields(fx, fy, fz), Vector3Fields(tx, ty, tz))
+
+
+_U32 = struct.Struct('<I')
+
+
+def unpack_float64_multiarray_data(raw):
+    """Return the data of a little-endian plain CDR Float64MultiArray (an array of doubles).
+
+    None for any other bytes (another encapsulation, damage, trailing bytes): the callers hand
+    them to a full decoder. The layout is read only to be skipped (a fault message is its
+    data). About 20 times cheaper than rclpy's typed take, which builds the layout's Python
+    objects too.
+    """
+    if raw[:4] != CDR_LE:
+        return None
+    try:
+        pos = 4
+        (ndims,) = _U32.unpack_from(raw, pos)
+        pos += 4
+        for _ in range(ndims):
+            (length,) = _U32.unpack_from(raw, pos)
+            # The label's bytes, then padding to 4 (offsets count from the header's end).
+            pos += 4 + length
+            pos += -(pos - 4) % 4 + 8
+        count = _U32.unpack_from(raw, pos + 4)[0]
+        pos += 8
+        if count:
+            pos += -(pos - 4) % 8
+        if len(raw) != pos + 8 * count:
+            return None
+        return list(_elements('d', count).unpack_from(raw, pos))
+    except struct.error:
+        return None
 
 
 def wrench_from_cdr(raw):
