@@ -13,6 +13,7 @@ import struct
 import time
 
 from geometry_msgs.msg import Wrench
+from hybrid_allocator_ros.allocation import check_fault_bounds, fault_bounds_list
 from hybrid_allocator_ros.bag import bagio
 from hybrid_allocator_ros.node import messages as rm
 import numpy as np
@@ -273,7 +274,12 @@ def test_fault_bounds_from_cdr_reads_what_rclpy_reads(n):
                 if got is not None:
                     fast += 1
                     assert _bit_list(got) == _bit_list(back.data), (dims, data, raw.hex())
-                want = _bounds_or_error(rm.parse_fault_bounds, back, len(data))
+                # The reference: the core's NumPy check of the typed message's data.
+                want = _bounds_or_error(lambda d, k: check_fault_bounds(d, k).tolist(),
+                                        back.data, len(data))
+                if isinstance(want, str):
+                    want = f'thruster_faults: {want}'
+                assert _bounds_or_error(rm.parse_fault_bounds, back, len(data)) == want
                 assert _bounds_or_error(rm.fault_bounds_from_cdr, raw, len(data)) == want
             assert rm.unpack_float64_multiarray_data(big) is None
             assert rm.unpack_float64_multiarray_data(rm.float64_multiarray_cdr(
@@ -295,3 +301,25 @@ def test_fault_bounds_from_cdr_refuses_damaged_bytes_with_a_value_error():
         assert rm.unpack_float64_multiarray_data(raw) is None
         with pytest.raises(ValueError, match='thruster_faults'):
             rm.fault_bounds_from_cdr(raw, 4)
+
+
+def test_fault_bounds_list_checks_as_check_fault_bounds():
+    """The float path (arrays of doubles, lists of floats) and the NumPy check agree."""
+    cases = [[1.0, 0.5, 0.0, 1.0], [1, 0.5, 0, 1], (1.0, 0.5, 0.0, 1.0), [1.0, 0.5, 0.0],
+             [1.0, 0.5, 0.0, 1.0, 1.0], [1.0, float('nan'), 0.0, 1.0], [1.0, 1.5, 0.0, 1.0],
+             [-0.0, 0.5, 1.0, 1.0], [-1e-300, 0.5, 1.0, 1.0], [[1.0, 0.5], [0.0, 1.0]],
+             ['a', 1.0, 1.0, 1.0], np.array([0.25, 0.5, 0.75, 1.0])]
+    for values in cases:
+        for given in (values, array('d', values) if _doubles(values) else values):
+            want = _bounds_or_error(lambda v: check_fault_bounds(v, 4).tolist(), given)
+            assert _bounds_or_error(lambda v: fault_bounds_list(v, 4), given) == want, given
+    given = [1.0, 0.5, 0.0, 1.0]
+    assert fault_bounds_list(given, 4) is not given
+
+
+def _doubles(values):
+    try:
+        array('d', values)
+    except (TypeError, ValueError):
+        return False
+    return True
