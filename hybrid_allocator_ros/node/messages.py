@@ -11,7 +11,7 @@ import struct
 from typing import NamedTuple
 
 from geometry_msgs.msg import Wrench
-from hybrid_allocator_ros.allocation import check_fault_bounds
+from hybrid_allocator_ros.allocation import fault_bounds_list
 from rclpy.qos import DurabilityPolicy
 from rclpy.qos import HistoryPolicy
 from rclpy.qos import QoSProfile
@@ -141,13 +141,33 @@ def output_problem(setpoints, u, n, full_scale, achieved=None):
 
 
 def parse_fault_bounds(msg, n):
-    """Return the s_i of a std_msgs/Float64MultiArray fault message as a numpy array.
+    """Return the s_i of a std_msgs/Float64MultiArray fault message as a list of floats.
 
     Raises ValueError unless it holds exactly ``n`` finite values in [0, 1]: the core's own
-    check of fault bounds (``allocation.check_fault_bounds``), named for the topic.
+    check of fault bounds (``allocation.fault_bounds_list``), named for the topic.
     """
     try:
-        return check_fault_bounds(msg.data, n)
+        return fault_bounds_list(msg.data, n)
+    except ValueError as e:
+        raise ValueError(f'thruster_faults: {e}') from None
+
+
+def fault_bounds_from_cdr(raw, n):
+    """Return the s_i of a thruster_faults message from its CDR bytes, as ``parse_fault_bounds``.
+
+    Raises ValueError for bytes that are no Float64MultiArray as for a message that holds no
+    valid fault bounds (both named for the topic).
+    """
+    data = unpack_float64_multiarray_data(raw)
+    if data is None:
+        from rclpy.serialization import deserialize_message
+        try:
+            data = deserialize_message(raw, Float64MultiArray).data
+        except Exception as exc:  # noqa: B902 - rclpy's decoder raises assorted errors
+            raise ValueError(f'thruster_faults: {len(raw)} bytes that do not decode as a '
+                             f'Float64MultiArray ({exc!r})') from None
+    try:
+        return fault_bounds_list(data, n)
     except ValueError as e:
         raise ValueError(f'thruster_faults: {e}') from None
 
@@ -266,6 +286,39 @@ def unpack_wrench_cdr(raw):
         return None
     fx, fy, fz, tx, ty, tz = _WRENCH_FROM_CDR.unpack(raw)
     return WrenchFields(Vector3Fields(fx, fy, fz), Vector3Fields(tx, ty, tz))
+
+
+_U32 = struct.Struct('<I')
+
+
+def unpack_float64_multiarray_data(raw):
+    """Return the data of a little-endian plain CDR Float64MultiArray (an array of doubles).
+
+    None for any other bytes (another encapsulation, damage, trailing bytes): the callers hand
+    them to a full decoder. The layout is read only to be skipped (a fault message is its
+    data). About 20 times cheaper than rclpy's typed take, which builds the layout's Python
+    objects too.
+    """
+    if raw[:4] != CDR_LE:
+        return None
+    try:
+        pos = 4
+        (ndims,) = _U32.unpack_from(raw, pos)
+        pos += 4
+        for _ in range(ndims):
+            (length,) = _U32.unpack_from(raw, pos)
+            # The label's bytes, then padding to 4 (offsets count from the header's end).
+            pos += 4 + length
+            pos += -(pos - 4) % 4 + 8
+        count = _U32.unpack_from(raw, pos + 4)[0]
+        pos += 8
+        if count:
+            pos += -(pos - 4) % 8
+        if len(raw) != pos + 8 * count:
+            return None
+        return list(_elements('d', count).unpack_from(raw, pos))
+    except struct.error:
+        return None
 
 
 def wrench_from_cdr(raw):
