@@ -403,7 +403,8 @@ class HybridAllocator:
                     'outside' if not inside else
                     'pseudoinverse' if key == st.free_key else 'fixed_point', self._B_rows)
             if key is not None:
-                tried = (key, inside, f)
+                # Not certified: what warm_step tried, for solve (solver.warm_step).
+                tried = (key, inside, f, c)
         iterations = 0
         key = None
         inner, f = True, None

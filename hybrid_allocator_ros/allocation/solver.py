@@ -202,6 +202,8 @@ class FaultState:
 
     #: Primal-dual active-set updates tried from each seed pattern before the iteration.
     PDAS_STEPS = 8
+    #: Patterns warm_step's local search certifies at most before it hands over to solve.
+    LOCAL_STEPS = 6
 
     def __init__(self, B, fault_bounds, u_min, u_max, W_v, epsilon, compiled=True,
                  layout=None, wv_cond=None):
@@ -642,20 +644,23 @@ class FaultState:
         ``iterations`` counts eq. 16 updates; ``inside`` is True when tau is in Phi (zero
         residual), False when outside and None when B lost rank (the caller decides);
         ``inner`` whether the W_v = I rows were used, ``facet`` the gauge's facet or None.
-        ``tried``: what ``warm_step`` saw of the warm pattern (proposal, side, facet), not
-        redone.
+        ``tried``: warm_step's hand-over (visited, side, facet, gauge): the patterns that
+        failed there, on that side's rows, and the side's proof, none of it redone.
         """
         if not self.lo:
             return [], 0, (), None, True, None
         if tried is not None and tried[1] == 'outer':
             # Proven clearly outside by one facet: no gauge; the pseudoinverse only if needed.
             f = tried[2]
-            return self._chains(t0, t1, t2, tn, warm, f, False, False, None, None, warm[1],
-                                tried[0], max_iterations, tol) + (False, f)
+            return self._chains(t0, t1, t2, tn, warm, f, False, False, None, None, tried[0],
+                                max_iterations, tol) + (False, f)
         if self._gauge_fn is not None:
             # The gauge first: outside Phi the pseudoinverse cannot be feasible, and is only
             # computed should the seeds below not certify (_chains).
-            g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
+            if tried is not None:
+                g, f = tried[3], tried[2]
+            else:
+                g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
             inside = g <= 1.0 + TOL_GAUGE
             near = g <= 1.0 + TOL_NEAR
             if inside:
@@ -681,20 +686,21 @@ class FaultState:
         # the chain bookkeeping below is needed.
         first = warm[1] if warm is not None else (self.facet_keys[f] if inside is False
                                                   else ukey)
-        if tried is not None and inner:
-            out = tried[0]              # warm_step's step of the warm pattern, the same rows
+        if tried is not None:
+            visited = tried[0]          # warm_step's steps, on these rows (inner: near or in)
         elif self.PDAS_STEPS:
             c = patterns.get(first)
             out = step(t0, t1, t2, tn, first, c or self.coefficients(first, inner))
             if out.__class__ is list:
                 return out, 0, first, inside, inner, f
+            visited = {first: out}
         else:
-            first = out = None
-        return self._chains(t0, t1, t2, tn, warm, f, inside, inner, ukey, u, first, out,
+            visited = {}
+        return self._chains(t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited,
                             max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
-        """Certify the previous call's pattern, or the one it proposes: (u, key, inside, c, f).
+        """Certify the previous call's pattern, or one near it: (u, key, inside, c, f).
 
         The common call of a smooth command (warm start, rank 3, the least-squares mode): no
         pseudoinverse and no gauge. ``warm`` is the previous call's (u, key, outer, facet, c,
@@ -704,15 +710,16 @@ class FaultState:
         1 + TOL_NEAR proves tau still clearly outside, since the gauge is the largest facet
         value; inside, a certified pattern whose free set spans R^3 and whose free thrusters
         needed no clipping puts tau in Phi (to round-off). When the warm pattern fails, the
-        one its update proposes (the neighbour a smooth command moves to) is certified next,
-        with the same rows. Where tau crosses dPhi the gauge is asked (solve's own test of
-        the side): clearly outside, the pattern goes on with the W_v rows; come in from
-        outside, see ``_entering``.
+        first pattern near it (``_successors``) is certified next, with the same rows. Should
+        that fail too, or tau cross dPhi, the gauge is asked (solve's own test of the side)
+        and the patterns around are searched on the side it names (``_search``).
 
         Returns (u, key, inside, c, f) when certified (c: key's rows, for the next warm start;
-        f: outside, the facet that proves it, else None); else (None, proposal, side, None, f)
-        for ``solve`` to go on from (side 'outer': tau proven clearly outside by facet f;
-        'inner': the W_v = I rows' proposal of the warm pattern), or five None.
+        f: outside, the facet that proves it, else None); else (None, visited, side, g, f)
+        for ``solve`` to go on from: ``visited`` maps every pattern that failed to the update
+        it proposed, on the rows of ``side`` ('outer': tau proven clearly outside by facet f;
+        'inner': the W_v = I rows, tau inside Phi or within TOL_NEAR of it, g and f the
+        gauge's), or five None (the full path from scratch).
         """
         key = warm[1]
         if not warm[2]:
@@ -733,63 +740,138 @@ class FaultState:
                 return None, None, None, None, None
             if out is None:
                 return None, None, None, None, None
-            c = patterns.get(out) or self.coefficients(out, True)
-            nxt = step_in(t0, t1, t2, tn, out, c)
-            if nxt.__class__ is list and self._spanning(out):
-                return nxt, out, True, c, None
+            visited = {key: out}
+            cand = out
+            c = patterns.get(cand) or self.coefficients(cand, True)
+            nxt = step_in(t0, t1, t2, tn, cand, c)
+            if nxt.__class__ is list:
+                if self._spanning(cand):
+                    return nxt, cand, True, c, None
+            elif nxt is not None:
+                visited[cand] = nxt
             # tau may have left Phi: clearly outside (the gauge, solve's own test of the side),
-            # the warm pattern goes on with the outside rows, as below.
+            # the warm pattern goes on with the outside rows, as below; else the search inside.
             g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
             if not g > 1.0 + TOL_NEAR:
-                return None, out, 'inner', None, None
-            c = None
+                return self._search(t0, t1, t2, tn, visited, None, True, g, f)
+            if self._identity_W:
+                # The outside rows are these: what certified or failed here holds there.
+                if nxt.__class__ is list:
+                    return nxt, cand, False, c, f
+                return self._search(t0, t1, t2, tn, visited, None, False, None, f)
+            # A candidate certified inside whose free set does not span: tau left Phi through
+            # it, mostly its optimum outside too, so it is certified first there.
+            queue = [cand, key] if nxt.__class__ is list else [key]
+            return self._search(t0, t1, t2, tn, {}, queue, False, None, f)
         else:
             f = warm[3]
             n0, n1, n2, k = self._facet_rows[f]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
-                # Another facet may prove it: the gauge, and then the same steps solve would
-                # take, one by one.
-                g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
+                # Another facet may prove it (the gauge: along dPhi outside, the common case),
+                # else tau has come in (_entering).
+                g, fg = self._gauge_fn(t0, t1, t2, self._gauge_c)
                 if not g > 1.0 + TOL_NEAR:
-                    return self._entering(t0, t1, t2, tn, key)
-            c = warm[4]
+                    return self._entering(t0, t1, t2, tn, key, f, g, fg)
+                f = fg
         patterns = self._patterns_out
         step = self._step_fn
-        c = c or patterns.get(key) or self.coefficients(key, False)
+        c = warm[4] or patterns.get(key) or self.coefficients(key, False)
         out = step(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             return out, key, False, c, f
         c = patterns.get(out) or self.coefficients(out, False)
         nxt = step(t0, t1, t2, tn, out, c)
-        return (nxt, out, False, c, f) if nxt.__class__ is list else \
-            (None, out, 'outer', None, f)
+        if nxt.__class__ is list:
+            return nxt, out, False, c, f
+        return self._search(t0, t1, t2, tn, {key: out, out: nxt}, None, False, None, f)
 
-    def _entering(self, t0, t1, t2, tn, key):
-        """Certify inside an outside pattern ``key`` or a one-thruster change of it (warm_step).
+    def _entering(self, t0, t1, t2, tn, key, facet, g, f):
+        """Certify inside Phi from the outside pattern ``key`` that held beyond ``facet``.
 
-        tau has come into Phi (or within TOL_NEAR of it) from outside, where ``key`` was the
-        optimum: the optimum inside mostly differs from it in one thruster, one of those whose
-        update changes (the full update changes them all at once and may overshoot, which
-        solve's chains then leave by single changes: the same candidates, found later).
-        Certified as in warm_step's inside branch (step_in, a spanning free set).
+        tau has come in (the gauge: ``g``, ``f``), mostly across that facet, and the optimum
+        inside frees one more thruster of ``key``. Which one, to first order: coming in by a
+        depth d along the facet's normal n takes moving a saturated thruster j off its bound
+        by d / |n . b_j|, at a cost rate of its stage-2 multiplier m_j (the W_v = I rows of
+        ``key``, whose free set spans the facet's plane), so the one of largest
+        m_j / |n . b_j| is certified first (on bench_allocation's long trajectory it was the
+        optimum in every such call); then ``_search`` goes on. Returns as warm_step.
         """
+        if g > 1.0 + TOL_GAUGE:
+            return None, {}, 'inner', g, f
         patterns = self._patterns_in
-        step_in = self._step_in_fn
-        out = step_in(t0, t1, t2, tn, key, patterns.get(key) or self.coefficients(key, True))
+        step = self._step_fn
+        c = patterns.get(key) or self.coefficients(key, True)
+        out = step(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             if self._spanning(key):
-                return out, key, True, patterns[key], None
-            return None, None, None, None, None
-        if out is None:
-            return None, None, None, None, None
-        for j, (a, b) in enumerate(zip(key, out)):
-            if a != b:
-                cand = key[:j] + (b,) + key[j + 1:]
-                c = patterns.get(cand) or self.coefficients(cand, True)
-                u = step_in(t0, t1, t2, tn, cand, c)
-                if u.__class__ is list and self._spanning(cand):
-                    return u, cand, True, c, None
-        return None, out, 'inner', None, None
+                return out, key, True, c, None
+            return None, {}, 'inner', g, f
+        visited = {key: out}
+        n0, n1, n2, _ = self._facet_rows[facet]
+        b0, b1, b2 = self.B_rows
+        best, jb = -math.inf, -1
+        for j, k in enumerate(key):
+            if k and not out[j]:
+                i = ROW * j
+                m = c[i + 6] * t0 + c[i + 7] * t1 + c[i + 8] * t2 + c[i + 9]
+                nb = abs(n0 * b0[j] + n1 * b1[j] + n2 * b2[j])
+                r = m / nb if nb > 0.0 else math.inf
+                if r > best:
+                    best, jb = r, j
+        if jb >= 0:
+            cand = key[:jb] + (0,) + key[jb + 1:]
+            cc = patterns.get(cand) or self.coefficients(cand, True)
+            u = step(t0, t1, t2, tn, cand, cc)
+            if u.__class__ is tuple:
+                visited[cand] = u
+            elif self._spanning(cand):
+                return u, cand, True, cc, None
+        return self._search(t0, t1, t2, tn, visited, None, True, g, f)
+
+    def _search(self, t0, t1, t2, tn, visited, queue, inner, g, f):
+        """Certify the patterns near those that failed, breadth first: warm_step's local search.
+
+        ``visited`` maps each pattern that failed to the update its step proposed; the
+        candidates are their ``_successors`` (``queue``: the first ones, when given), at most
+        LOCAL_STEPS of them, certified with one rows side as solve certifies: the W_v = I rows
+        (``inner``) for tau in Phi by the gauge (``g`` <= 1 + TOL_GAUGE; inside, a pattern
+        whose free set does not span R^3 is left to solve, which takes it, so that a warm
+        pattern certified inside always spans), the W_v rows for tau proven clearly outside
+        by facet ``f``. Any certified pattern is the optimum (the certificate is exact), so the
+        order only decides how soon it is found: along a smooth command the optimum mostly
+        differs from a failed pattern in one of the thrusters its update changes, where the
+        full update, changing them all at once, may overshoot and cycle. Returns warm_step's
+        certified 5-tuple, or its hand-over to solve, with every failed step in ``visited``.
+        """
+        side = 'inner' if inner else 'outer'
+        if inner and g > 1.0 + TOL_GAUGE:
+            # Within TOL_NEAR outside dPhi: solve decides (its region is 'outside').
+            return None, visited, side, g, f
+        if queue is None:
+            queue = []
+            for key, out in visited.items():
+                queue += _successors(key, out)
+        patterns = self._patterns_in if inner else self._patterns_out
+        step = self._step_fn
+        budget = self.LOCAL_STEPS
+        i = 0
+        while i < len(queue) and budget:
+            cand = queue[i]
+            i += 1
+            if cand in visited:
+                continue
+            budget -= 1
+            c = patterns.get(cand) or self.coefficients(cand, inner)
+            out = step(t0, t1, t2, tn, cand, c)
+            if out.__class__ is list:
+                if not inner:
+                    return out, cand, False, c, f
+                if self._spanning(cand):
+                    return out, cand, True, c, None
+                break
+            visited[cand] = out
+            queue += _successors(cand, out)
+        return None, visited, side, g, f
 
     def _spanning(self, key):
         """Return whether pattern ``key``'s free set spans R^3 (cached)."""
@@ -799,26 +881,25 @@ class FaultState:
             spans = self._spans[key] = self.layout.rank[mask] == 3
         return spans
 
-    def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, first, out,
+    def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited,
                 max_iterations, tol):
-        """Continue ``solve`` after the first seed's first step (``first`` proposed ``out``)."""
+        """Continue ``solve`` after the steps already taken (``visited``, see below)."""
         lo, hi = self.lo, self.hi
         seed = self.facet_keys[f] if inside is False else ukey
         patterns = self._patterns_in if inner else self._patterns_out
         coefficients = self.coefficients
         step = self._step_fn
-        # visited: pattern -> the update it proposed. A chain that reaches a pattern another
-        # chain stopped at follows that chain's proposals for free (so a chain cut short by
-        # PDAS_STEPS is continued), and stops only on a cycle.
-        visited = {} if first is None else {first: out}
+        # visited: pattern -> the update it proposed (the first seed's first step, or
+        # warm_step's search). A chain that reaches a pattern another chain stopped at follows
+        # that chain's proposals for free (so a chain cut short by PDAS_STEPS is continued),
+        # and stops only on a cycle.
         # Outside Phi the clipped pseudoinverse's pattern is the last seed, computed (with u,
         # the iteration's start) only when the chains before it did not certify.
         seeds = (seed,) if inside is not False else (seed, None)
-        for n_chain, key in enumerate(seeds if warm is None else (warm[1],) + seeds):
+        for key in seeds if warm is None else (warm[1],) + seeds:
             if key is None:
                 u, _, key = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
-            # The first chain's first step was taken in solve.
-            steps = 1 if n_chain == 0 and first is not None else 0
+            steps = 0
             seen = set()
             while steps < self.PDAS_STEPS:
                 seen.add(key)
@@ -916,6 +997,18 @@ class FaultState:
         cand = cand[res[cand] <= best + CUT * (tn + self.extent)]
         k = int(cand[np.argmin(cost[cand])])
         return U[k].tolist(), self._keys[k]
+
+
+def _successors(key, out):
+    """Return the candidates after pattern ``key`` whose update proposed ``out`` (_search).
+
+    The patterns that differ from ``key`` in one of the thrusters the update changes, in
+    thruster order; then, when it changes more than one, the update itself.
+    """
+    singles = [key[:i] + (b,) + key[i + 1:] for i, (a, b) in enumerate(zip(key, out)) if a != b]
+    if len(singles) > 1:
+        singles.append(out)
+    return singles
 
 
 def _around(key, inside, both):
