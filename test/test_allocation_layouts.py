@@ -707,6 +707,98 @@ def test_warm_step_gives_what_the_full_path_gives_on_random_states(seed):
             assert abs(g - 1.0) < 1e-9
 
 
+def counting_steps(state):
+    """Wrap a fault state's generated step and step_in; return the list their calls count in."""
+    calls = [0]
+    for name in ('_step_fn', '_step_in_fn'):
+        fn = getattr(state, name)
+
+        def counted(*args, fn=fn):
+            calls[0] += 1
+            return fn(*args)
+        setattr(state, name, counted)
+    return calls
+
+
+def test_coming_into_phi_frees_the_thruster_of_largest_multiplier_per_depth_first():
+    """Coming into Phi from outside, the warm start certifies in two steps in nearly every call.
+
+    tau swings 2 % in and out of dPhi while its direction turns (n = 4..6 in physical units,
+    143 entries each). Coming in frees one saturated thruster of the outside pattern; the
+    warm start tries first the one of largest stage-1 multiplier per depth m_j / |n . b_j|
+    (solver.FaultState._entering): the pattern itself fails, that one certifies. In thruster
+    order the same calls take two steps in about a third of the entries. Every entry gives
+    the full path's u.
+    """
+    two = entries = 0
+    for seed, n in itertools.product(range(6), (4, 5, 6)):
+        rng = np.random.default_rng(seed)
+        B, u_min = layout(n, rng)
+        alloc = HybridAllocator(B=B, u_min=u_min)
+        full = HybridAllocator(B=B, u_min=u_min)
+        full._state.warm_step = lambda *args: (None,) * 5
+        st = alloc._state
+        calls = counting_steps(st)
+        a, b = np.linalg.qr(rng.normal(size=(3, 2)))[0].T
+        scale = np.array(alloc._row_scale)
+        for k in range(3000):
+            d = np.cos(0.01 * k) * a + np.sin(0.01 * k) * b
+            tau = (1.0 + 0.02 * np.sin(0.3 * k)) / st.gauge(*(d * scale).tolist())[0] * d
+            warm = alloc._warm
+            calls[0] = 0
+            r = alloc.allocate(tau)
+            if warm is not None and warm[2] and r.region != 'outside':
+                entries += 1
+                two += calls[0] <= 2
+                np.testing.assert_allclose(r.u, full.allocate(tau).u, atol=1e-9)
+    assert entries == 18 * 143
+    assert two >= 0.85 * entries, (two, entries)
+
+
+def test_solve_redoes_no_step_the_warm_start_took():
+    """What warm_step tried and saw fail is handed to solve (visited), never certified again.
+
+    Within one call no pattern is stepped twice on the same rows after a step that proposed
+    another pattern (a step that certified, or step_in's clipped None, may be redone: solve
+    accepts what warm_step may not). Random layouts n = 4..6, W_v I or full, a trajectory in
+    and out of Phi; the warm start must have handed over in some calls.
+    """
+    handed = 0
+    for seed, n in itertools.product(range(4), (4, 5, 6)):
+        rng = np.random.default_rng(4100 + seed)
+        B, u_min = layout(n, rng)
+        A = rng.normal(size=(3, 3))
+        W_v = A @ A.T + 0.1 * np.eye(3) if seed % 2 else None
+        try:
+            alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+        except ValueError:
+            continue
+        st = alloc._state
+        seen = {}
+        for name in ('_step_fn', '_step_in_fn'):
+            fn = getattr(st, name)
+
+            def recorded(t0, t1, t2, tn, key, c, fn=fn):
+                out = fn(t0, t1, t2, tn, key, c)
+                assert (key, id(c)) not in seen, (key, seen[(key, id(c))])
+                if out.__class__ is tuple:
+                    seen[(key, id(c))] = out
+                return out
+            setattr(st, name, recorded)
+        warm_step = st.warm_step
+
+        def counted(*args):
+            nonlocal handed
+            got = warm_step(*args)
+            handed += got[0] is None and got[1] is not None
+            return got
+        st.warm_step = counted
+        for tau in smooth_trajectory(B, 3000, 0.02, rng.uniform(0.1, 1.0, 3)):
+            seen.clear()
+            alloc.allocate(tau)
+    assert handed > 0
+
+
 @pytest.mark.parametrize('seed', range(20))
 def test_warm_start_from_a_vertex_just_outside_phi_does_not_call_a_tau_further_out_inside(seed):
     """The warm pattern certified within 1e-9 outside dPhi (W_v = I rows) has no free thruster.
