@@ -669,7 +669,8 @@ def assert_warm_start_consistent(alloc):
     u, key, outer, facet, c, spans = warm[:6]
     if c is not None:
         assert c == st.coefficients(key, not outer)
-    if outer:
+    if outer and st._gauge_fn is not None:
+        # (B short of rank has no gauge and no warm_step: outer names the W_v rows alone.)
         assert facet is not None
     if spans:
         assert not outer and st._spanning(key)
