@@ -1014,18 +1014,20 @@ def _successors(key, out):
 def _around(key, inside, both):
     """Yield (pattern, rows side) around ``key`` in the order ``FaultState.prepare`` builds.
 
-    The patterns that differ from ``key`` in one thruster on its own side (``inside``); with
-    ``both`` (W_v != I: two rows sides), ``key`` and those on the other side; then the ones
-    that differ in two thrusters, on its side and then (``both``) on the other.
+    With ``both`` (W_v != I: two rows sides), ``key`` on the other side; the patterns that
+    differ from ``key`` in one thruster on its own side (``inside``), then (``both``) on the
+    other; then the ones that differ in two thrusters, on its side and then on the other.
     """
     n = len(key)
     others = [tuple(v for v in (-1, 0, 1) if v != k) for k in key]
     one = [key[:i] + (v,) + key[i + 1:] for i in range(n) for v in others[i]]
     sides = (inside, not inside) if both else (inside,)
+    if both:
+        # A call that crosses dPhi certifies key on the other side first (warm_step).
+        yield key, not inside
     for cand in one:
         yield cand, inside
     if both:
-        yield key, not inside
         for cand in one:
             yield cand, not inside
     for side in sides:
