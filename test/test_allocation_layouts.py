@@ -1114,16 +1114,16 @@ def test_prepare_with_no_budget_builds_nothing():
 
 @pytest.mark.parametrize('n', [3, 4, 6])
 def test_around_lists_each_pattern_within_two_thrusters_once_nearest_first(n):
-    """_around: one-thruster changes on the own side, the key and those on the other, then two."""
+    """_around: (both sides) the key on the other; one-thruster changes, own side first; two."""
     from hybrid_allocator_ros.allocation.solver import _around
     key = tuple(itertools.islice(itertools.cycle((1, 0, -1)), n))
     for both in (False, True):
         got = list(_around(key, True, both))
         assert len(got) == len(set(got))
         dist = [(_distance(k, key), side) for k, side in got]
-        want = [(1, True)] * (2 * n)
+        want = ([(0, False)] if both else []) + [(1, True)] * (2 * n)
         if both:
-            want += [(0, False)] + [(1, False)] * (2 * n)
+            want += [(1, False)] * (2 * n)
         pairs = 4 * n * (n - 1) // 2
         want += [(2, True)] * pairs + ([(2, False)] * pairs if both else [])
         assert dist == want

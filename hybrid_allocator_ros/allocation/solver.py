@@ -847,11 +847,12 @@ class FaultState:
         if inner and g > 1.0 + TOL_GAUGE:
             # Within TOL_NEAR outside dPhi: solve decides (its region is 'outside').
             return None, visited, side, g, f
+        patterns = self._patterns_in if inner else self._patterns_out
         if queue is None:
             queue = []
             for key, out in visited.items():
-                queue += _successors(key, out)
-        patterns = self._patterns_in if inner else self._patterns_out
+                queue += _successors(key, out, None if inner else patterns.get(key),
+                                     t0, t1, t2)
         step = self._step_fn
         budget = self.LOCAL_STEPS
         i = 0
@@ -870,7 +871,7 @@ class FaultState:
                     return out, cand, True, c, None
                 break
             visited[cand] = out
-            queue += _successors(cand, out)
+            queue += _successors(cand, out, None if inner else c, t0, t1, t2)
         return None, visited, side, g, f
 
     def _spanning(self, key):
@@ -999,14 +1000,25 @@ class FaultState:
         return U[k].tolist(), self._keys[k]
 
 
-def _successors(key, out):
+def _successors(key, out, c=None, t0=0.0, t1=0.0, t2=0.0):
     """Return the candidates after pattern ``key`` whose update proposed ``out`` (_search).
 
     The patterns that differ from ``key`` in one of the thrusters the update changes, in
-    thruster order; then, when it changes more than one, the update itself.
+    thruster order; then, when it changes more than one, the update itself. Given key's rows
+    ``c`` (outside Phi, the W_v rows), the thrusters it releases come first, the one of
+    largest stage-1 gradient g_i (the residual's steepest descent) first.
     """
     singles = [key[:i] + (b,) + key[i + 1:] for i, (a, b) in enumerate(zip(key, out)) if a != b]
     if len(singles) > 1:
+        if c is not None:
+            ranked = []
+            for i, (a, b) in enumerate(zip(key, out)):
+                if a != b:
+                    r = ROW * i
+                    ranked.append((-(c[r] * t0 + c[r + 1] * t1 + c[r + 2] * t2 + c[r + 3])
+                                   if a else math.inf, i))
+            ranked.sort()
+            singles = [key[:i] + (out[i],) + key[i + 1:] for _, i in ranked]
         singles.append(out)
     return singles
 
