@@ -741,8 +741,12 @@ class FaultState:
             if out is None:
                 return None, None, None, None, None
             visited = {key: out}
+            # The update next, where its rows are built (see the outside branch below).
             cand = out
-            c = patterns.get(cand) or self.coefficients(cand, True)
+            c = patterns.get(cand)
+            if c is None:
+                cand = _successors(key, out)[0]
+                c = patterns.get(cand) or self.coefficients(cand, True)
             nxt = step_in(t0, t1, t2, tn, cand, c)
             if nxt.__class__ is list:
                 if self._spanning(cand):
@@ -779,7 +783,11 @@ class FaultState:
         out = step(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             return out, key, False, c, f
-        c = patterns.get(out) or self.coefficients(out, False)
+        # The update next, where its rows are built (else, mostly a change of several
+        # thrusters that prepare() did not reach, the search tries single changes first).
+        c = patterns.get(out)
+        if c is None:
+            return self._search(t0, t1, t2, tn, {key: out}, None, False, None, f)
         nxt = step(t0, t1, t2, tn, out, c)
         if nxt.__class__ is list:
             return nxt, out, False, c, f
