@@ -800,6 +800,37 @@ def test_solve_redoes_no_step_the_warm_start_took():
     assert handed > 0
 
 
+def test_a_jump_of_tau_skips_the_search_around_the_warm_pattern():
+    """A step command (rest, then far outside, and back) goes to solve, not around the old pattern.
+
+    warm_step searches near the warm pattern only when tau moved less than JUMP times Phi's
+    extent (a smooth command); after a jump the search would build and certify patterns in
+    vain. Every call gives the full path's u; the search runs on no jump, and on the smooth
+    trajectory after them it does run.
+    """
+    rng = np.random.default_rng(233)
+    B, u_min = layout(6, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    full._state.warm_step = lambda *args: (None,) * 5
+    st = alloc._state
+    searched = [0]
+    search = st._search
+
+    def counted(*args):
+        searched[0] += 1
+        return search(*args)
+    st._search = counted
+    ext = np.abs(B).sum(axis=1)
+    for k in range(400):
+        tau = rng.uniform(-1.5, 1.5, 3) * ext if k % 2 else rng.uniform(-0.1, 0.1, 3) * ext
+        np.testing.assert_allclose(alloc.allocate(tau).u, full.allocate(tau).u, atol=1e-9)
+    assert searched[0] == 0
+    for tau in smooth_trajectory(B, 3000, 0.01, (0.7, 0.5, 0.3)):
+        np.testing.assert_allclose(alloc.allocate(tau).u, full.allocate(tau).u, atol=1e-9)
+    assert searched[0] > 0
+
+
 @pytest.mark.parametrize('seed', range(20))
 def test_warm_start_from_a_vertex_just_outside_phi_does_not_call_a_tau_further_out_inside(seed):
     """The warm pattern certified within 1e-9 outside dPhi (W_v = I rows) has no free thruster.

@@ -71,6 +71,9 @@ from .geometry import DEAD_BOUND
 #: matrix (the coefficients' own relative error is ~ kappa * eps); 64 eps is the margin.
 REL = 64 * float(np.finfo(float).eps)
 
+#: A move of tau (|d tau|_1) since the warm call beyond JUMP times Phi's extent is a jump, where
+#: warm_step leaves the search for solve (FaultState._jumped).
+JUMP = 0.1
 #: A residual |B u - tau|_inf up to CUT * (|tau|_inf + extent of Phi) is round-off: u
 #: reproduces tau. Also the scale of residual ties in the exhaustive step and of range(B).
 CUT = 1e3 * REL
@@ -738,7 +741,7 @@ class FaultState:
                 if warm[5] or self._spanning(key):
                     return out, key, True, c, None
                 return None, None, None, None, None
-            if out is None:
+            if out is None or self._jumped(t0, t1, t2, warm):
                 return None, None, None, None, None
             visited = {key: out}
             # The update next, where its rows are built (see the outside branch below).
@@ -771,6 +774,8 @@ class FaultState:
             f = warm[3]
             n0, n1, n2, k = self._facet_rows[f]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
+                if self._jumped(t0, t1, t2, warm):
+                    return None, None, None, None, None
                 # Another facet may prove it (the gauge: along dPhi outside, the common case),
                 # else tau has come in (_entering).
                 g, fg = self._gauge_fn(t0, t1, t2, self._gauge_c)
@@ -783,6 +788,8 @@ class FaultState:
         out = step(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             return out, key, False, c, f
+        if self._jumped(t0, t1, t2, warm):
+            return None, None, None, None, None
         # The update next, where its rows are built (else, mostly a change of several
         # thrusters that prepare() did not reach, the search tries single changes first).
         c = patterns.get(out)
@@ -792,6 +799,17 @@ class FaultState:
         if nxt.__class__ is list:
             return nxt, out, False, c, f
         return self._search(t0, t1, t2, tn, {key: out, out: nxt}, None, False, None, f)
+
+    def _jumped(self, t0, t1, t2, warm):
+        """Return whether tau moved more than JUMP times Phi's extent since the warm call.
+
+        Asked once the warm pattern failed: the search around it (``_search``) pays where
+        tau moved a little (a smooth command: the optimum is near); after a jump (a step
+        command, a first call far from rest) it mostly builds and certifies patterns in
+        vain, and solve, which starts where tau is (its facet, the clipped pseudoinverse),
+        goes first.
+        """
+        return abs(t0 - warm[6]) + abs(t1 - warm[7]) + abs(t2 - warm[8]) > JUMP * self.extent
 
     def _entering(self, t0, t1, t2, tn, key, facet, g, f):
         """Certify inside Phi from the outside pattern ``key`` that held beyond ``facet``.
