@@ -759,16 +759,18 @@ class FaultState:
             # tau may have left Phi: clearly outside (the gauge, solve's own test of the side),
             # the warm pattern goes on with the outside rows, as below; else the search inside.
             g, f = self._gauge_fn(t0, t1, t2, self._gauge_c)
+            # What the candidate's update proposes is mostly where tau went: tried first.
+            lead = (nxt,) if nxt.__class__ is tuple else ()
             if not g > 1.0 + TOL_NEAR:
-                return self._search(t0, t1, t2, tn, visited, None, True, g, f)
+                return self._search(t0, t1, t2, tn, visited, None, True, g, f, lead)
             if self._identity_W:
                 # The outside rows are these: what certified or failed here holds there.
                 if nxt.__class__ is list:
                     return nxt, cand, False, c, f
-                return self._search(t0, t1, t2, tn, visited, None, False, None, f)
+                return self._search(t0, t1, t2, tn, visited, None, False, None, f, lead)
             # A candidate certified inside whose free set does not span: tau left Phi through
             # it, mostly its optimum outside too, so it is certified first there.
-            queue = [cand, key] if nxt.__class__ is list else [key]
+            queue = [cand, key] if nxt.__class__ is list else [key, nxt]
             return self._search(t0, t1, t2, tn, {}, queue, False, None, f)
         else:
             f = warm[3]
@@ -854,11 +856,12 @@ class FaultState:
                 return u, cand, True, cc, None
         return self._search(t0, t1, t2, tn, visited, None, True, g, f)
 
-    def _search(self, t0, t1, t2, tn, visited, queue, inner, g, f):
+    def _search(self, t0, t1, t2, tn, visited, queue, inner, g, f, lead=()):
         """Certify the patterns near those that failed, breadth first: warm_step's local search.
 
         ``visited`` maps each pattern that failed to the update its step proposed; the
-        candidates are their ``_successors`` (``queue``: the first ones, when given), at most
+        candidates are ``lead``, then their ``_successors`` (``queue``: the first ones, when
+        given), at most
         LOCAL_STEPS of them, certified with one rows side as solve certifies: the W_v = I rows
         (``inner``) for tau in Phi by the gauge (``g`` <= 1 + TOL_GAUGE; inside, a pattern
         whose free set does not span R^3 is left to solve, which takes it, so that a warm
@@ -875,7 +878,7 @@ class FaultState:
             return None, visited, side, g, f
         patterns = self._patterns_in if inner else self._patterns_out
         if queue is None:
-            queue = []
+            queue = list(lead)
             for key, out in visited.items():
                 queue += _successors(key, out, None if inner else patterns.get(key),
                                      t0, t1, t2)
