@@ -51,8 +51,9 @@ per fault state and side of Phi when first needed) for rank-deficient or ill-con
 sets and the exhaustive step. Nothing is compiled per fault state or pattern (see codegen.py).
 
 Per call, a warm start goes first (``warm_step``): the previous pattern certified alone, its
-side of Phi proven without the gauge. Otherwise the gauge decides the side; inside Phi the
-pseudoinverse (steps 1-2) comes next.
+side of Phi proven without the gauge; failing that, the patterns near it, on the side the
+gauge names (``_search``, ``_entering``). Otherwise the gauge decides the side; inside Phi the
+pseudoinverse (steps 1-2) comes next, with what the warm start saw fail not redone.
 """
 
 import itertools
