@@ -1021,6 +1021,56 @@ def _distance(a, b):
     return sum(x != y for x, y in zip(a, b))
 
 
+def test_leaving_phi_through_a_candidate_certified_clipped_inside():
+    """Regression: warm inside, tau leaves Phi (gauge > 1 + TOL_NEAR), W_v != I.
+
+    The warm pattern (all free, n = 3) fails; its update (thruster 0 to its upper bound)
+    certifies with the W_v = I rows but with free thruster 1 past its bound within its
+    round-off allowance (step_in: None). The search outside was handed that None as a
+    pattern (KeyError). The call must give the reference's u and the cold call's setpoints.
+    """
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(3, 3))
+    A = rng.normal(size=(3, 3))
+    W_v = A @ A.T + 0.1 * np.eye(3)
+    probe = HybridAllocator(B=B, W_v=W_v)
+    st = probe._state
+    D = np.array(probe._row_scale)
+    Bn = B * D[:, None]
+    hi = np.array(st.hi)
+    cand = (1, 0, 0)
+    c = st.coefficients(cand, True)
+
+    def tau_n(mu):
+        return Bn @ np.array([hi[0] + 1e-4, mu, 0.1])
+
+    def x1(mu):
+        t = tau_n(mu)
+        r = codegen.ROW
+        return c[r] * t[0] + c[r + 1] * t[1] + c[r + 2] * t[2] + c[r + 3]
+
+    # Where cand's free thruster 1 reaches its bound (x1 is affine in mu), then just past it.
+    mu = (hi[1] - x1(0.0)) / (x1(1.0) - x1(0.0))
+    for _ in range(4000):
+        t = tau_n(mu).tolist()
+        if st._step_in_fn(*t, max(map(abs, t)), cand, c) is None:
+            break
+        mu = np.nextafter(mu, np.inf)
+    else:
+        pytest.fail('no tau where the candidate certifies clipped')
+    assert st.gauge(*t)[0] > 1.0 + 1e-9
+    tau = np.array(t) / D
+    fast = HybridAllocator(B=B, W_v=W_v)
+    cold = HybridAllocator(B=B, W_v=W_v, warm_start=False)
+    assert fast.allocate(0.999 * tau).region == 'pseudoinverse'
+    assert fast._warm[1] == (0, 0, 0)
+    r = fast.allocate(tau)
+    assert r.region == 'outside'
+    np.testing.assert_allclose(r.u, exact_box(tau, B, -np.ones(3), np.ones(3), W_v=W_v),
+                               rtol=0, atol=1e-7)
+    assert r.setpoints.tolist() == cold.allocate(tau).setpoints.tolist()
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     """prepare(): the patterns around the warm one built ahead, results unchanged.

@@ -769,9 +769,10 @@ class FaultState:
                 if nxt.__class__ is list:
                     return nxt, cand, False, c, f
                 return self._search(t0, t1, t2, tn, visited, None, False, None, f, lead)
-            # A candidate certified inside whose free set does not span: tau left Phi through
-            # it, mostly its optimum outside too, so it is certified first there.
-            queue = [cand, key] if nxt.__class__ is list else [key, nxt]
+            # A candidate certified inside (whose free set does not span, or with a free
+            # thruster clipped: step_in's None, no pattern): tau left Phi through it, mostly
+            # its optimum outside too, so it is certified first there.
+            queue = [key, nxt] if nxt.__class__ is tuple else [cand, key]
             return self._search(t0, t1, t2, tn, {}, queue, False, None, f)
         else:
             f = warm[3]
