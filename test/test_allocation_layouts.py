@@ -1071,6 +1071,36 @@ def test_leaving_phi_through_a_candidate_certified_clipped_inside():
     assert r.setpoints.tolist() == cold.allocate(tau).setpoints.tolist()
 
 
+def test_the_search_inside_takes_no_pattern_whose_free_thruster_it_clipped():
+    """Regression: along a facet 3e-9 inside dPhi the search took a clipped certificate.
+
+    Thrusters 2 and 3 are both within 5e-10 of a bound. From the warm pattern (-1, 0, 0, 0)
+    the search inside certified (0, 0, -1, 0) with free thruster 3 past its bound within
+    its round-off allowance, clipped: u 9.5e-10 from the optimum (residual 6e-8 N), and a
+    warm start the next call's step_in refuses. The optimum's own pattern (0, 0, 0, 1) is
+    exact; the reference gives it to ~3e-13.
+    """
+    B = np.array([[160.63376154838008, 69.69648102943032, 98.56999119570658,
+                   -115.48280203011895, -71.33392871149393],
+                  [87.39535863958466, -12.002388741177821, 11.370970138508016,
+                   -9.60204488765075, 51.03924569181931],
+                  [-42.03304644793776, -8.434456219496795, -43.19893813449907,
+                   -2.9707544086938724, 77.96110743495477]])
+    u_min = np.array([-0.9640841362598136, -0.5952440120292586, -0.8482628109510655,
+                      -0.6962766225345124, -0.7580961294689654])
+    u_max = np.array([0.8447090187461821, 0.8484601068393625, 0.7509983774714455,
+                      0.785261850321612, 0.9323313276850107])
+    s = np.array([0.9886321829413414, 0.028367495129907695, 1.0, 1.0, 0.0])
+    before = [-327.9817867841217, -100.38442369359986, 74.44418935697598]
+    tau = [-328.01691977508204, -100.37837346252769, 74.44844104471888]
+    alloc = HybridAllocator(B=B, u_min=u_min, u_max=u_max, fault_bounds=s)
+    alloc.allocate(before)
+    r = alloc.allocate(tau)
+    np.testing.assert_allclose(r.u, exact_box(tau, B, s * u_min, s * u_max, s), rtol=0,
+                               atol=1e-11)
+    assert r.region == 'fixed_point'
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     """prepare(): the patterns around the warm one built ahead, results unchanged.

@@ -829,11 +829,12 @@ class FaultState:
         if g > 1.0 + TOL_GAUGE:
             return None, {}, 'inner', g, f
         patterns = self._patterns_in
-        step = self._step_fn
+        # step_in, as in _search: a clipped u is left to solve.
+        step = self._step_in_fn
         c = patterns.get(key) or self.coefficients(key, True)
         out = step(t0, t1, t2, tn, key, c)
-        if out.__class__ is list:
-            if self._spanning(key):
+        if out.__class__ is not tuple:
+            if out is not None and self._spanning(key):
                 return out, key, True, c, None
             return None, {}, 'inner', g, f
         visited = {key: out}
@@ -854,7 +855,7 @@ class FaultState:
             u = step(t0, t1, t2, tn, cand, cc)
             if u.__class__ is tuple:
                 visited[cand] = u
-            elif self._spanning(cand):
+            elif u is not None and self._spanning(cand):
                 return u, cand, True, cc, None
         return self._search(t0, t1, t2, tn, visited, None, True, g, f)
 
@@ -863,16 +864,19 @@ class FaultState:
 
         ``visited`` maps each pattern that failed to the update its step proposed; the
         candidates are ``lead``, then their ``_successors`` (``queue``: the first ones, when
-        given), at most
-        LOCAL_STEPS of them, certified with one rows side as solve certifies: the W_v = I rows
-        (``inner``) for tau in Phi by the gauge (``g`` <= 1 + TOL_GAUGE; inside, a pattern
-        whose free set does not span R^3 is left to solve, which takes it, so that a warm
-        pattern certified inside always spans), the W_v rows for tau proven clearly outside
-        by facet ``f``. Any certified pattern is the optimum (the certificate is exact), so the
-        order only decides how soon it is found: along a smooth command the optimum mostly
-        differs from a failed pattern in one of the thrusters its update changes, where the
-        full update, changing them all at once, may overshoot and cycle. Returns warm_step's
-        certified 5-tuple, or its hand-over to solve, with every failed step in ``visited``.
+        given), at most LOCAL_STEPS of them, certified with one rows side as solve certifies:
+        the W_v = I rows (``inner``) for tau in Phi by the gauge (``g`` <= 1 + TOL_GAUGE), the
+        W_v rows for tau proven clearly outside by facet ``f``. Inside, a pattern whose free
+        set does not span R^3 is left to solve, which takes it, so that a warm pattern
+        certified inside always spans; so is a u with a free thruster clipped (step_in's None:
+        the certificate let it past its bound by its round-off allowance, B u misses tau by
+        as much, and the next call's step_in would refuse it), where another pattern, mostly
+        the optimum's own, is exact. Any certified pattern is the optimum (to the
+        certificate's round-off), so the order only decides how soon it is found: along a
+        smooth command the optimum mostly differs from a failed pattern in one of the
+        thrusters its update changes, where the full update, changing them all at once, may
+        overshoot and cycle. Returns warm_step's certified 5-tuple, or its hand-over to solve,
+        with every failed step in ``visited``.
         """
         side = 'inner' if inner else 'outer'
         if inner and g > 1.0 + TOL_GAUGE:
@@ -884,7 +888,8 @@ class FaultState:
             for key, out in visited.items():
                 queue += _successors(key, out, None if inner else patterns.get(key),
                                      t0, t1, t2)
-        step = self._step_fn
+        # Inside step_in (a clipped u: None, no proposal); its proposals are step's.
+        step = self._step_in_fn if inner else self._step_fn
         budget = self.LOCAL_STEPS
         i = 0
         while i < len(queue) and budget:
@@ -895,6 +900,8 @@ class FaultState:
             budget -= 1
             c = patterns.get(cand) or self.coefficients(cand, inner)
             out = step(t0, t1, t2, tn, cand, c)
+            if out is None:
+                continue
             if out.__class__ is list:
                 if not inner:
                     return out, cand, False, c, f
