@@ -1021,7 +1021,8 @@ def _distance(a, b):
     return sum(x != y for x, y in zip(a, b))
 
 
-def test_leaving_phi_through_a_candidate_certified_clipped_inside():
+@pytest.mark.parametrize('compiled', [True, False])
+def test_leaving_phi_through_a_candidate_certified_clipped_inside(compiled):
     """Regression: warm inside, tau leaves Phi (gauge > 1 + TOL_NEAR), W_v != I.
 
     The warm pattern (all free, n = 3) fails; its update (thruster 0 to its upper bound)
@@ -1033,7 +1034,7 @@ def test_leaving_phi_through_a_candidate_certified_clipped_inside():
     B = rng.normal(size=(3, 3))
     A = rng.normal(size=(3, 3))
     W_v = A @ A.T + 0.1 * np.eye(3)
-    probe = HybridAllocator(B=B, W_v=W_v)
+    probe = HybridAllocator(B=B, W_v=W_v, compiled=compiled)
     st = probe._state
     D = np.array(probe._row_scale)
     Bn = B * D[:, None]
@@ -1060,7 +1061,7 @@ def test_leaving_phi_through_a_candidate_certified_clipped_inside():
         pytest.fail('no tau where the candidate certifies clipped')
     assert st.gauge(*t)[0] > 1.0 + 1e-9
     tau = np.array(t) / D
-    fast = HybridAllocator(B=B, W_v=W_v)
+    fast = HybridAllocator(B=B, W_v=W_v, compiled=compiled)
     cold = HybridAllocator(B=B, W_v=W_v, warm_start=False)
     assert fast.allocate(0.999 * tau).region == 'pseudoinverse'
     assert fast._warm[1] == (0, 0, 0)
@@ -1071,7 +1072,8 @@ def test_leaving_phi_through_a_candidate_certified_clipped_inside():
     assert r.setpoints.tolist() == cold.allocate(tau).setpoints.tolist()
 
 
-def test_the_search_inside_takes_no_pattern_whose_free_thruster_it_clipped():
+@pytest.mark.parametrize('compiled', [True, False])
+def test_the_search_inside_takes_no_pattern_whose_free_thruster_it_clipped(compiled):
     """Regression: along a facet 3e-9 inside dPhi the search took a clipped certificate.
 
     Thrusters 2 and 3 are both within 5e-10 of a bound. From the warm pattern (-1, 0, 0, 0)
@@ -1093,7 +1095,7 @@ def test_the_search_inside_takes_no_pattern_whose_free_thruster_it_clipped():
     s = np.array([0.9886321829413414, 0.028367495129907695, 1.0, 1.0, 0.0])
     before = [-327.9817867841217, -100.38442369359986, 74.44418935697598]
     tau = [-328.01691977508204, -100.37837346252769, 74.44844104471888]
-    alloc = HybridAllocator(B=B, u_min=u_min, u_max=u_max, fault_bounds=s)
+    alloc = HybridAllocator(B=B, u_min=u_min, u_max=u_max, fault_bounds=s, compiled=compiled)
     alloc.allocate(before)
     r = alloc.allocate(tau)
     np.testing.assert_allclose(r.u, exact_box(tau, B, s * u_min, s * u_max, s), rtol=0,
