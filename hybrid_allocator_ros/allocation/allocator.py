@@ -405,6 +405,9 @@ class HybridAllocator:
             if key is not None:
                 # Not certified: what warm_step tried, for solve (solver.warm_step).
                 tried = (key, inside, f, c)
+            elif inside == 'jump':
+                # tau jumped: the full path starts where tau is, not from the old pattern.
+                warm = None
         iterations = 0
         key = None
         inner, f = True, None

@@ -657,7 +657,7 @@ class FaultState:
             # Proven clearly outside by one facet: no gauge; the pseudoinverse only if needed.
             f = tried[2]
             return self._chains(t0, t1, t2, tn, warm, f, False, False, None, None, tried[0],
-                                max_iterations, tol) + (False, f)
+                                True, max_iterations, tol) + (False, f)
         if self._gauge_fn is not None:
             # The gauge first: outside Phi the pseudoinverse cannot be feasible, and is only
             # computed should the seeds below not certify (_chains).
@@ -699,9 +699,9 @@ class FaultState:
                 return out, 0, first, inside, inner, f
             visited = {first: out}
         else:
-            visited = {}
+            first, visited = None, {}
         return self._chains(t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited,
-                            max_iterations, tol) + (inner, f)
+                            first is not None, max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
         """Certify the previous call's pattern, or one near it: (u, key, inside, c, f).
@@ -723,7 +723,8 @@ class FaultState:
         for ``solve`` to go on from: ``visited`` maps every pattern that failed to the update
         it proposed, on the rows of ``side`` ('outer': tau proven clearly outside by facet f;
         'inner': the W_v = I rows, tau inside Phi or within TOL_NEAR of it, g and f the
-        gauge's), or five None (the full path from scratch).
+        gauge's), or five None (the full path from scratch), or ``_JUMPED`` (tau jumped, see
+        ``_jumped``: the full path from scratch without the warm start).
         """
         key = warm[1]
         if not warm[2]:
@@ -742,8 +743,10 @@ class FaultState:
                 if warm[5] or self._spanning(key):
                     return out, key, True, c, None
                 return None, None, None, None, None
-            if out is None or self._jumped(t0, t1, t2, warm):
+            if out is None:
                 return None, None, None, None, None
+            if self._jumped(t0, t1, t2, warm):
+                return _JUMPED
             visited = {key: out}
             # The update next, where its rows are built (see the outside branch below).
             cand = out
@@ -779,7 +782,7 @@ class FaultState:
             n0, n1, n2, k = self._facet_rows[f]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
                 if self._jumped(t0, t1, t2, warm):
-                    return None, None, None, None, None
+                    return _JUMPED
                 # Another facet may prove it (the gauge: along dPhi outside, the common case),
                 # else tau has come in (_entering).
                 g, fg = self._gauge_fn(t0, t1, t2, self._gauge_c)
@@ -793,7 +796,7 @@ class FaultState:
         if out.__class__ is list:
             return out, key, False, c, f
         if self._jumped(t0, t1, t2, warm):
-            return None, None, None, None, None
+            return _JUMPED
         # The update next, where its rows are built (else, mostly a change of several
         # thrusters that prepare() did not reach, the search tries single changes first).
         c = patterns.get(out)
@@ -920,9 +923,13 @@ class FaultState:
             spans = self._spans[key] = self.layout.rank[mask] == 3
         return spans
 
-    def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited,
+    def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited, taken,
                 max_iterations, tol):
-        """Continue ``solve`` after the steps already taken (``visited``, see below)."""
+        """Continue ``solve`` after the steps already taken (``visited``, see below).
+
+        ``taken``: the first chain's first step was taken (by solve or warm_step), and counts
+        against its PDAS_STEPS.
+        """
         lo, hi = self.lo, self.hi
         seed = self.facet_keys[f] if inside is False else ukey
         patterns = self._patterns_in if inner else self._patterns_out
@@ -935,10 +942,10 @@ class FaultState:
         # Outside Phi the clipped pseudoinverse's pattern is the last seed, computed (with u,
         # the iteration's start) only when the chains before it did not certify.
         seeds = (seed,) if inside is not False else (seed, None)
-        for key in seeds if warm is None else (warm[1],) + seeds:
+        for n_chain, key in enumerate(seeds if warm is None else (warm[1],) + seeds):
             if key is None:
                 u, _, key = self._pinv_fn(t0, t1, t2, tn, self._pinv_c)
-            steps = 0
+            steps = 1 if n_chain == 0 and taken else 0
             seen = set()
             while steps < self.PDAS_STEPS:
                 seen.add(key)
@@ -1036,6 +1043,10 @@ class FaultState:
         cand = cand[res[cand] <= best + CUT * (tn + self.extent)]
         k = int(cand[np.argmin(cost[cand])])
         return U[k].tolist(), self._keys[k]
+
+
+#: warm_step's answer after a jump of tau (FaultState._jumped): the full path, warm start dropped.
+_JUMPED = (None, None, 'jump', None, None)
 
 
 def _successors(key, out, c=None, t0=0.0, t1=0.0, t2=0.0):
