@@ -669,7 +669,8 @@ def assert_warm_start_consistent(alloc):
     u, key, outer, facet, c, spans = warm[:6]
     if c is not None:
         assert c == st.coefficients(key, not outer)
-    if outer:
+    if outer and st._gauge_fn is not None:
+        # (B short of rank has no gauge and no warm_step: outer names the W_v rows alone.)
         assert facet is not None
     if spans:
         assert not outer and st._spanning(key)
@@ -705,6 +706,129 @@ def test_warm_step_gives_what_the_full_path_gives_on_random_states(seed):
         if a.region != b.region:
             g = fast._state.gauge(*(np.array(fast._row_scale) * tau).tolist())[0]
             assert abs(g - 1.0) < 1e-9
+
+
+def counting_steps(state):
+    """Wrap a fault state's generated step and step_in; return the list their calls count in."""
+    calls = [0]
+    for name in ('_step_fn', '_step_in_fn'):
+        fn = getattr(state, name)
+
+        def counted(*args, fn=fn):
+            calls[0] += 1
+            return fn(*args)
+        setattr(state, name, counted)
+    return calls
+
+
+def test_coming_into_phi_frees_the_thruster_of_largest_multiplier_per_depth_first():
+    """Coming into Phi from outside, the warm start certifies in two steps in nearly every call.
+
+    tau swings 2 % in and out of dPhi while its direction turns (n = 4..6 in physical units,
+    143 entries each). Coming in frees one saturated thruster of the outside pattern; the
+    warm start tries first the one of largest stage-1 multiplier per depth m_j / |n . b_j|
+    (solver.FaultState._entering): the pattern itself fails, that one certifies. In thruster
+    order the same calls take two steps in about a third of the entries. Every entry gives
+    the full path's u.
+    """
+    two = entries = 0
+    for seed, n in itertools.product(range(6), (4, 5, 6)):
+        rng = np.random.default_rng(seed)
+        B, u_min = layout(n, rng)
+        alloc = HybridAllocator(B=B, u_min=u_min)
+        full = HybridAllocator(B=B, u_min=u_min)
+        full._state.warm_step = lambda *args: (None,) * 5
+        st = alloc._state
+        calls = counting_steps(st)
+        a, b = np.linalg.qr(rng.normal(size=(3, 2)))[0].T
+        scale = np.array(alloc._row_scale)
+        for k in range(3000):
+            d = np.cos(0.01 * k) * a + np.sin(0.01 * k) * b
+            tau = (1.0 + 0.02 * np.sin(0.3 * k)) / st.gauge(*(d * scale).tolist())[0] * d
+            warm = alloc._warm
+            calls[0] = 0
+            r = alloc.allocate(tau)
+            if warm is not None and warm[2] and r.region != 'outside':
+                entries += 1
+                two += calls[0] <= 2
+                np.testing.assert_allclose(r.u, full.allocate(tau).u, atol=1e-9)
+    assert entries == 18 * 143
+    assert two >= 0.85 * entries, (two, entries)
+
+
+def test_solve_redoes_no_step_the_warm_start_took():
+    """What warm_step tried and saw fail is handed to solve (visited), never certified again.
+
+    Within one call no pattern is stepped twice on the same rows after a step that proposed
+    another pattern (a step that certified, or step_in's clipped None, may be redone: solve
+    accepts what warm_step may not). Random layouts n = 4..6, W_v I or full, a trajectory in
+    and out of Phi; the warm start must have handed over in some calls.
+    """
+    handed = 0
+    for seed, n in itertools.product(range(4), (4, 5, 6)):
+        rng = np.random.default_rng(4100 + seed)
+        B, u_min = layout(n, rng)
+        A = rng.normal(size=(3, 3))
+        W_v = A @ A.T + 0.1 * np.eye(3) if seed % 2 else None
+        try:
+            alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+        except ValueError:
+            continue
+        st = alloc._state
+        seen = {}
+        for name in ('_step_fn', '_step_in_fn'):
+            fn = getattr(st, name)
+
+            def recorded(t0, t1, t2, tn, key, c, fn=fn):
+                out = fn(t0, t1, t2, tn, key, c)
+                assert (key, id(c)) not in seen, (key, seen[(key, id(c))])
+                if out.__class__ is tuple:
+                    seen[(key, id(c))] = out
+                return out
+            setattr(st, name, recorded)
+        warm_step = st.warm_step
+
+        def counted(*args):
+            nonlocal handed
+            got = warm_step(*args)
+            handed += got[0] is None and got[1] is not None
+            return got
+        st.warm_step = counted
+        for tau in smooth_trajectory(B, 3000, 0.02, rng.uniform(0.1, 1.0, 3)):
+            seen.clear()
+            alloc.allocate(tau)
+    assert handed > 0
+
+
+def test_a_jump_of_tau_skips_the_search_around_the_warm_pattern():
+    """A step command (rest, then far outside, and back) goes to solve, not around the old pattern.
+
+    warm_step searches near the warm pattern only when tau moved less than JUMP times Phi's
+    extent (a smooth command); after a jump the search would build and certify patterns in
+    vain. Every call gives the full path's u; the search runs on no jump, and on the smooth
+    trajectory after them it does run.
+    """
+    rng = np.random.default_rng(233)
+    B, u_min = layout(6, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    full = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    full._state.warm_step = lambda *args: (None,) * 5
+    st = alloc._state
+    searched = [0]
+    search = st._search
+
+    def counted(*args):
+        searched[0] += 1
+        return search(*args)
+    st._search = counted
+    ext = np.abs(B).sum(axis=1)
+    for k in range(400):
+        tau = rng.uniform(-1.5, 1.5, 3) * ext if k % 2 else rng.uniform(-0.1, 0.1, 3) * ext
+        np.testing.assert_allclose(alloc.allocate(tau).u, full.allocate(tau).u, atol=1e-9)
+    assert searched[0] == 0
+    for tau in smooth_trajectory(B, 3000, 0.01, (0.7, 0.5, 0.3)):
+        np.testing.assert_allclose(alloc.allocate(tau).u, full.allocate(tau).u, atol=1e-9)
+    assert searched[0] > 0
 
 
 @pytest.mark.parametrize('seed', range(20))
@@ -897,6 +1021,88 @@ def _distance(a, b):
     return sum(x != y for x, y in zip(a, b))
 
 
+@pytest.mark.parametrize('compiled', [True, False])
+def test_leaving_phi_through_a_candidate_certified_clipped_inside(compiled):
+    """Regression: warm inside, tau leaves Phi (gauge > 1 + TOL_NEAR), W_v != I.
+
+    The warm pattern (all free, n = 3) fails; its update (thruster 0 to its upper bound)
+    certifies with the W_v = I rows but with free thruster 1 past its bound within its
+    round-off allowance (step_in: None). The search outside was handed that None as a
+    pattern (KeyError). The call must give the reference's u and the cold call's setpoints.
+    """
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(3, 3))
+    A = rng.normal(size=(3, 3))
+    W_v = A @ A.T + 0.1 * np.eye(3)
+    probe = HybridAllocator(B=B, W_v=W_v, compiled=compiled)
+    st = probe._state
+    D = np.array(probe._row_scale)
+    Bn = B * D[:, None]
+    hi = np.array(st.hi)
+    cand = (1, 0, 0)
+    c = st.coefficients(cand, True)
+
+    def tau_n(mu):
+        return Bn @ np.array([hi[0] + 1e-4, mu, 0.1])
+
+    def x1(mu):
+        t = tau_n(mu)
+        r = codegen.ROW
+        return c[r] * t[0] + c[r + 1] * t[1] + c[r + 2] * t[2] + c[r + 3]
+
+    # Where cand's free thruster 1 reaches its bound (x1 is affine in mu), then just past it.
+    mu = (hi[1] - x1(0.0)) / (x1(1.0) - x1(0.0))
+    for _ in range(4000):
+        t = tau_n(mu).tolist()
+        if st._step_in_fn(*t, max(map(abs, t)), cand, c) is None:
+            break
+        mu = np.nextafter(mu, np.inf)
+    else:
+        pytest.fail('no tau where the candidate certifies clipped')
+    assert st.gauge(*t)[0] > 1.0 + 1e-9
+    tau = np.array(t) / D
+    fast = HybridAllocator(B=B, W_v=W_v, compiled=compiled)
+    cold = HybridAllocator(B=B, W_v=W_v, warm_start=False)
+    assert fast.allocate(0.999 * tau).region == 'pseudoinverse'
+    assert fast._warm[1] == (0, 0, 0)
+    r = fast.allocate(tau)
+    assert r.region == 'outside'
+    np.testing.assert_allclose(r.u, exact_box(tau, B, -np.ones(3), np.ones(3), W_v=W_v),
+                               rtol=0, atol=1e-7)
+    assert r.setpoints.tolist() == cold.allocate(tau).setpoints.tolist()
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_the_search_inside_takes_no_pattern_whose_free_thruster_it_clipped(compiled):
+    """Regression: along a facet 3e-9 inside dPhi the search took a clipped certificate.
+
+    Thrusters 2 and 3 are both within 5e-10 of a bound. From the warm pattern (-1, 0, 0, 0)
+    the search inside certified (0, 0, -1, 0) with free thruster 3 past its bound within
+    its round-off allowance, clipped: u 9.5e-10 from the optimum (residual 6e-8 N), and a
+    warm start the next call's step_in refuses. The optimum's own pattern (0, 0, 0, 1) is
+    exact; the reference gives it to ~3e-13.
+    """
+    B = np.array([[160.63376154838008, 69.69648102943032, 98.56999119570658,
+                   -115.48280203011895, -71.33392871149393],
+                  [87.39535863958466, -12.002388741177821, 11.370970138508016,
+                   -9.60204488765075, 51.03924569181931],
+                  [-42.03304644793776, -8.434456219496795, -43.19893813449907,
+                   -2.9707544086938724, 77.96110743495477]])
+    u_min = np.array([-0.9640841362598136, -0.5952440120292586, -0.8482628109510655,
+                      -0.6962766225345124, -0.7580961294689654])
+    u_max = np.array([0.8447090187461821, 0.8484601068393625, 0.7509983774714455,
+                      0.785261850321612, 0.9323313276850107])
+    s = np.array([0.9886321829413414, 0.028367495129907695, 1.0, 1.0, 0.0])
+    before = [-327.9817867841217, -100.38442369359986, 74.44418935697598]
+    tau = [-328.01691977508204, -100.37837346252769, 74.44844104471888]
+    alloc = HybridAllocator(B=B, u_min=u_min, u_max=u_max, fault_bounds=s, compiled=compiled)
+    alloc.allocate(before)
+    r = alloc.allocate(tau)
+    np.testing.assert_allclose(r.u, exact_box(tau, B, s * u_min, s * u_max, s), rtol=0,
+                               atol=1e-11)
+    assert r.region == 'fixed_point'
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     """prepare(): the patterns around the warm one built ahead, results unchanged.
@@ -1021,16 +1227,16 @@ def test_prepare_with_no_budget_builds_nothing():
 
 @pytest.mark.parametrize('n', [3, 4, 6])
 def test_around_lists_each_pattern_within_two_thrusters_once_nearest_first(n):
-    """_around: one-thruster changes on the own side, the key and those on the other, then two."""
+    """_around: (both sides) the key on the other; one-thruster changes, own side first; two."""
     from hybrid_allocator_ros.allocation.solver import _around
     key = tuple(itertools.islice(itertools.cycle((1, 0, -1)), n))
     for both in (False, True):
         got = list(_around(key, True, both))
         assert len(got) == len(set(got))
         dist = [(_distance(k, key), side) for k, side in got]
-        want = [(1, True)] * (2 * n)
+        want = ([(0, False)] if both else []) + [(1, True)] * (2 * n)
         if both:
-            want += [(0, False)] + [(1, False)] * (2 * n)
+            want += [(1, False)] * (2 * n)
         pairs = 4 * n * (n - 1) // 2
         want += [(2, True)] * pairs + ([(2, False)] * pairs if both else [])
         assert dist == want
