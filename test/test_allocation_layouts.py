@@ -975,6 +975,80 @@ def test_prepare_of_a_fresh_allocator_starts_at_rest_and_completes(W_v):
     assert alloc._warm is None and alloc.prepare() == 0
 
 
+@pytest.mark.parametrize('seed', range(8))
+def test_a_free_sets_maps_by_the_scalar_closed_form_are_the_batchs_bits(seed):
+    """FaultState._scalar_set (a set first met before build_sets) gives batch_sets' own bits.
+
+    Every free set, both rows sides, random layouts n = 3..6 in physical units, weak and dead
+    thrusters, W_v I or full: the same flat row (bit for bit, signs of zero included) and
+    round-off factor, and None exactly where the batch does not serve the set (its SVD's).
+    """
+    from hybrid_allocator_ros.allocation.solver import FaultState
+    rng = np.random.default_rng(5200 + seed)
+    n = 3 + seed % 4
+    B, u_min = layout(n, rng)
+    s = np.where(rng.random(n) < 0.5, rng.uniform(0.05, 1.0, n), 1.0)
+    if seed % 3 == 0:
+        s[rng.integers(n)] = 0.0
+    A = rng.normal(size=(3, 3))
+    W_v = A @ A.T + 0.1 * np.eye(3) if seed % 2 else None
+    try:
+        alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+        st = FaultState(alloc._Bn, s, alloc.u_min, alloc.u_max, alloc._weighting, alloc.epsilon,
+                        layout=alloc._layout)
+    except ValueError:
+        pytest.skip('a state the core refuses (its conditioning)')
+    assert not st.sets_built
+    na = len(st.alive)
+    sides = {True, st._identity_W}
+    lazy = {(side, f): st._scalar_set(side, f) for side in sides for f in range(1 << na)}
+    assert st.build_sets() and st.sets_built and not st.build_sets()
+    served = 0
+    for (side, f), got in lazy.items():
+        flat, ok, rel = st._sets[side]
+        if not ok[f]:
+            assert got is None, (side, f)
+            continue
+        served += 1
+        assert _bits(got[0]).tolist() == _bits(flat[f].tolist()).tolist(), (side, f)
+        assert got[1] == float(rel[f])
+    assert served >= 2 ** na - 2 * na
+
+
+def test_a_fault_estimate_never_computes_every_set_a_fault_that_stays_does():
+    """A new state every cycle is allocated from the sets its calls meet; one that stays gets all.
+
+    Cycles of set_fault_bounds, prepare, allocate, prepare (the node's, a fault estimate at the
+    wrench rate): after the first state (taken to stay) no state computes every free set's
+    maps. Held for SETS_AFTER prepare() calls a state computes them, and the next state is
+    computed whole at once. Every answer equals a fresh allocator's in that state.
+    """
+    from hybrid_allocator_ros.allocation.allocator import SETS_AFTER
+    rng = np.random.default_rng(257)
+    B, u_min = layout(6, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    taus = smooth_trajectory(B, 200, 0.02, (0.7, 0.5, 0.3))
+    lazy = []
+    for k, tau in enumerate(taus):
+        s = rng.uniform(0.3, 1.0, 6)
+        alloc.set_fault_bounds(s)
+        lazy.append(not alloc._state.sets_built)
+        alloc.prepare()
+        got = alloc.allocate(tau)
+        alloc.prepare()
+        want = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0], fault_bounds=s,
+                               warm_start=False).allocate(tau)
+        np.testing.assert_allclose(got.u, want.u, atol=1e-9)
+        assert got.setpoints.tolist() == want.setpoints.tolist()
+    assert not lazy[0] and all(lazy[1:])
+    st = alloc._state
+    for _ in range(SETS_AFTER - 2):
+        alloc.prepare()
+    assert st.sets_built
+    alloc.set_fault_bounds(rng.uniform(0.3, 1.0, 6))
+    assert alloc._state.sets_built
+
+
 def test_prepare_allocates_no_tau_but_the_last_one():
     """prepare() with no warm start allocates the tau before a fault change, never an older one.
 

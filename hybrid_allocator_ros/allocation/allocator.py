@@ -33,6 +33,10 @@ WV_COND_MAX = 1e4
 #: for every direction not within ~1e-6 of a degenerate one; and the closed forms, which
 #: cancel terms of size |tau|, keep ~1e-10 of accuracy instead of losing it all at 1e16.
 TAU_FAR = 1e6
+#: The prepare() call of a fault state that computes all its free sets' maps at once
+#: (FaultState.build_sets): the third, so that a fault estimate replaced within a call or two
+#: never pays for them.
+SETS_AFTER = 3
 
 
 class AllocationResult:
@@ -192,6 +196,9 @@ class HybridAllocator:
         # The tau prepare() allocates to start warm (see there): at first, the vehicle at rest.
         self._carry = (0.0, 0.0, 0.0)
         self._state = None
+        # prepare() calls with the state in force (see set_fault_bounds): the first state is
+        # taken to stay.
+        self._tenure = SETS_AFTER
         self.fault_state_builds = 0
         self.last_build_seconds = 0.0
         self._healthy_volume = attainable_volume(self._Bn, np.ones(self.n), self.u_min,
@@ -201,6 +208,8 @@ class HybridAllocator:
                                     max(np.abs(self.u_min).max(), self.u_max.max())) / \
             max(self._row_scale)
         self.set_fault_bounds(np.ones(self.n) if fault_bounds is None else fault_bounds)
+        # So is the first one set after it (a fault message at start-up, a parameter).
+        self._tenure = SETS_AFTER
 
     def _set_output(self, directions, reverse_ratio, thrust_exponent, full_scale):
         if self._asymmetric and reverse_ratio is not None:
@@ -277,6 +286,14 @@ class HybridAllocator:
             if self._warm is not None:
                 self._carry = self._warm[6:]
             self._warm = None
+            # A state that stayed (SETS_AFTER prepare() calls or more: a fault that came and
+            # stays) is followed by another that will: its free sets are computed now. After
+            # one replaced within a call or two (a fault estimate), when a call needs them.
+            if self._tenure >= SETS_AFTER and not state.sets_built:
+                t_start = time.perf_counter()
+                state.build_sets()
+                self.last_build_seconds += time.perf_counter() - t_start
+            self._tenure = 0
         self._state = state
         self._fault_bounds = s
         self._fault_key = key
@@ -336,6 +353,17 @@ class HybridAllocator:
         certify with the closed form's rows, which differ in the last bits (u up to 1.5e-14
         apart in 12 of 1.87 million fuzzed calls; setpoints the same).
         """
+        st = self._state
+        self._tenure += 1
+        if not st.sets_built:
+            # A young state: a fault estimate replaces it within a call or two, where every
+            # pattern built ahead (a free set's maps by the scalar closed form each) is lost;
+            # one that stays has its sets computed at once on its SETS_AFTER-th prepare,
+            # and patterns are built ahead from then on.
+            if self._tenure >= SETS_AFTER:
+                st.build_sets()
+                return 0
+            max_patterns = 0
         warm = self._warm
         built = 0
         if warm is None:

@@ -242,6 +242,7 @@ class FaultState:
         # (key, rows side) -> where prepare() goes on around key (a generator, _around).
         self._cursors = {}
         self._batch = {}
+        self._sets = {}                 # none to compute with no thruster alive (see below)
         self._svd = None
         self._fp = None
         # Ascending: inserting each dead thruster's 0 at its index leaves the others in place.
@@ -263,14 +264,18 @@ class FaultState:
         if layout.max_cond * self._w_ratio > COND_MAX:
             self._batch_svd()
         self._w_of = dict(zip(al, self._w))
-        # Every free set's maps with the state (closed_form.batch_sets, NumPy element-wise, the
-        # same bits as the scalar closed form), so that a pattern met for the first time costs
-        # only its own rows (pattern_rows). Outside Phi a W_v other than I has maps of its own.
+        # A free set's maps (pattern_rows takes them; outside Phi a W_v other than I has maps
+        # of its own): by the scalar closed form when the set is first met, until build_sets()
+        # has computed every set's at once (closed_form.batch_sets, NumPy element-wise: the
+        # same bits). The state is in force at once for a fault estimate that changes every
+        # cycle, where one call meets a few sets; a state that stays pays the batch once,
+        # and a pattern met for the first time then costs only its own rows.
         self._free_id = lay[5]
         self._set_maps = {}
         # Per set one flat row of maps (codegen 'rows' layout), listed as Python floats when
         # the set is first met (listing all 2^n at build would cost a fault estimate more).
-        self._sets = batch_sets(layout, self.alive, self._w, w_shared.sides, lay[4], REL)
+        self._sets = None
+        self._sets_args = (layout, self.alive, self._w, w_shared.sides, lay[4], REL)
         rows = []
         for col, w, lo, hi in zip(aset.col_rows, self._w, self.lo, self.hi):
             rows += col
@@ -537,10 +542,55 @@ class FaultState:
         """Return (flat maps, rel) of free set ``f`` (local mask), or None (the SVD's)."""
         entry = self._set_maps.get((side, f), _MISSING)
         if entry is _MISSING:
-            flat, ok, rel = self._sets[side]
-            entry = self._set_maps[(side, f)] = (flat[f].tolist(), float(rel[f])) if ok[f] \
-                else None
+            if self._sets is None:
+                entry = self._scalar_set(side, f)
+            else:
+                flat, ok, rel = self._sets[side]
+                entry = (flat[f].tolist(), float(rel[f])) if ok[f] else None
+            self._set_maps[(side, f)] = entry
         return entry
+
+    def _scalar_set(self, side, f):
+        """Return ``_maps_of``'s entry of free set ``f`` by the scalar closed form.
+
+        The flat row ``batch_sets`` lists per thruster (12 floats: the closed-form or stage-1
+        gradient row and its magnitude, the stage-2 multiplier row and its magnitude, +0.0 on
+        a free thruster), from ``_scalar_maps``: the same bits (tested).
+        """
+        key = tuple(0 if f >> j & 1 else 1 for j in range(len(self.alive)))
+        got = self._scalar_maps(key, side)
+        if got is None:
+            return None
+        (K, Ka, G, Ga, M, Ma), rel = got
+        flat = []
+        for i in range(len(key)):
+            if i in K:
+                flat += K[i]
+                flat += Ka[i]
+                flat += _ZEROS6
+            else:
+                flat += G[i]
+                flat += Ga[i]
+                flat += M[i]
+                flat += Ma[i]
+        return flat, rel
+
+    @property
+    def sets_built(self):
+        """Return whether every free set's maps are computed (``build_sets``)."""
+        return self._sets is not None
+
+    def build_sets(self):
+        """Compute every free set's maps at once (closed_form.batch_sets); return True if new.
+
+        Idle work (``HybridAllocator.prepare``, once the state has stayed in force): a free
+        set first met after it costs a slice of the batch (about 1 us) instead of the scalar
+        closed form (12-35 us at n = 4..6), for the same bits.
+        """
+        if self._sets is not None:
+            return False
+        self._sets = batch_sets(*self._sets_args)
+        return True
 
     def _scalar_maps(self, key, inside):
         """Return (maps, rel) of ``key``'s free set by the scalar closed form, or None."""
@@ -916,6 +966,9 @@ class FaultState:
         cand = cand[res[cand] <= best + CUT * (tn + self.extent)]
         k = int(cand[np.argmin(cost[cand])])
         return U[k].tolist(), self._keys[k]
+
+
+_ZEROS6 = [0.0] * 6
 
 
 def _around(key, inside, both):
