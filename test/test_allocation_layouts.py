@@ -1253,6 +1253,12 @@ def test_a_fault_estimate_never_computes_every_set_a_fault_that_stays_does():
     assert st.sets_built
     alloc.set_fault_bounds(rng.uniform(0.3, 1.0, 6))
     assert alloc._state.sets_built
+    # Never prepared: nothing computes a state's sets ahead, so each is computed whole at once.
+    plain = HybridAllocator(B=B, u_min=u_min)
+    for tau in taus[:20]:
+        plain.set_fault_bounds(rng.uniform(0.3, 1.0, 6))
+        assert plain._state.sets_built
+        plain.allocate(tau)
 
 
 def test_prepare_allocates_no_tau_but_the_last_one():

@@ -197,8 +197,9 @@ class HybridAllocator:
         self._carry = (0.0, 0.0, 0.0)
         self._state = None
         # prepare() calls with the state in force (see set_fault_bounds): the first state is
-        # taken to stay.
+        # taken to stay. _preparing: prepare() has been called.
         self._tenure = SETS_AFTER
+        self._preparing = False
         self.fault_state_builds = 0
         self.last_build_seconds = 0.0
         self._healthy_volume = attainable_volume(self._Bn, np.ones(self.n), self.u_min,
@@ -288,8 +289,10 @@ class HybridAllocator:
             self._warm = None
             # A state that stayed (SETS_AFTER prepare() calls or more: a fault that came and
             # stays) is followed by another that will: its free sets are computed now. After
-            # one replaced within a call or two (a fault estimate), when a call needs them.
-            if self._tenure >= SETS_AFTER and not state.sets_built:
+            # one replaced within a call or two (a fault estimate), when a call needs them,
+            # or on prepare(); so an allocator whose prepare() is never called (nothing
+            # would compute them ahead) computes every state's at once.
+            if (self._tenure >= SETS_AFTER or not self._preparing) and not state.sets_built:
                 t_start = time.perf_counter()
                 state.build_sets()
                 self.last_build_seconds += time.perf_counter() - t_start
@@ -355,6 +358,7 @@ class HybridAllocator:
         """
         st = self._state
         self._tenure += 1
+        self._preparing = True
         if not st.sets_built:
             # A young state: a fault estimate replaces it within a call or two, where every
             # pattern built ahead (a free set's maps by the scalar closed form each) is lost;
