@@ -798,12 +798,17 @@ class FaultState:
             if self._jumped(t0, t1, t2, warm):
                 return _JUMPED
             visited = {key: out}
-            # The update next, where its rows are built (see the outside branch below).
+            # The update next, unless prepare() built key's single changes and not it (see
+            # the outside branch below).
             cand = out
             c = patterns.get(cand)
             if c is None:
-                cand = _successors(key, out)[0]
-                c = patterns.get(cand) or self.coefficients(cand, True)
+                single = _successors(key, out)[0]
+                c = patterns.get(single)
+                if c is None:
+                    c = self.coefficients(cand, True)
+                else:
+                    cand = single
             nxt = step_in(t0, t1, t2, tn, cand, c)
             if nxt.__class__ is list:
                 if self._spanning(cand):
@@ -847,11 +852,13 @@ class FaultState:
             return out, key, False, c, f
         if self._jumped(t0, t1, t2, warm):
             return _JUMPED
-        # The update next, where its rows are built (else, mostly a change of several
-        # thrusters that prepare() did not reach, the search tries single changes first).
+        # The update next, unless prepare() built key's single changes and not it (mostly a
+        # change of several thrusters): then the search tries those first.
         c = patterns.get(out)
         if c is None:
-            return self._search(t0, t1, t2, tn, {key: out}, None, False, None, f)
+            if _successors(key, out)[0] in patterns:
+                return self._search(t0, t1, t2, tn, {key: out}, None, False, None, f)
+            c = self.coefficients(out, False)
         nxt = step(t0, t1, t2, tn, out, c)
         if nxt.__class__ is list:
             return nxt, out, False, c, f
