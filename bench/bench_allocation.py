@@ -164,7 +164,10 @@ def fault_state_switch(calls=2000):
     """Time a new fault state every call (a fault estimate) against quadprog building its own.
 
     Each call puts fresh s_i in force and allocates one tau; quadprog builds G, C, b for the same
-    s_i and solves. Also set_fault_bounds alone, and a cached state.
+    s_i and solves. Also set_fault_bounds alone, and a cached state. After each call
+    ``HybridAllocator.prepare()``, as the node calls it once per wake-up (not timed: with a new
+    state every call it builds nothing ahead, see README), so that the allocator sees the
+    fault estimate it is: a new state replaced after one call.
     """
     rng = np.random.default_rng(5)
     print(f'\nnew fault state every call ({calls} calls): times in microseconds')
@@ -188,6 +191,7 @@ def fault_state_switch(calls=2000):
                 QuadprogAllocator(B, S[k]).allocate(taus[k])
                 t3 = time.perf_counter_ns()
                 t_set[k], t_all[k], t_qp[k] = t1 - t0, t2 - t0, t3 - t2
+                alloc.prepare()
             cached = np.empty(200)
             for k in range(200):
                 s = S[k % 2].tolist()
