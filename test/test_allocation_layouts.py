@@ -800,6 +800,30 @@ def test_solve_redoes_no_step_the_warm_start_took():
     assert handed > 0
 
 
+@pytest.mark.xfail(strict=True, reason='known defect, open: the near band is too narrow here')
+def test_known_defect_just_beyond_the_near_band_a_warm_call_certifies_another_pattern():
+    """A review's fuzz (seed 1942): tau 1.3e-9 outside dPhi, W_v full (cond 71), three alive.
+
+    The previous call was in the near band (9.9e-10 outside: the W_v = I rows decide); this
+    one is just beyond it, where the W_v rows decide, and there two patterns pass their
+    certificate: the stage-1 gradients are of the residual's size, ~1e-9, within their
+    round-off allowance. The cold call finds the reference's, the warm one the other, 3e-3
+    away in u (a setpoint step later in that run). Strict: it fails once fixed.
+    """
+    B = [[25.23219557708897, -26.6048701553039, -67.73660126458049, 53.126417569380976],
+         [-11.560529353313996, -78.27365499683226, -93.76336265456416, 27.076783428508325],
+         [13.604130397005417, -42.933467283581024, -3.3912014488447175, -41.76281849340913]]
+    W_v = [[0.19744533809487358, 0.5510066554068657, -0.3091812357793945],
+           [0.5510066554068657, 3.626685783563119, -2.7079331095012087],
+           [-0.3091812357793945, -2.7079331095012087, 5.766460956860958]]
+    s = np.array([0.0, 1.0, 1.0, 1.0])
+    tau = [131.1020008686869, 151.29889857493305, -21.512411445262163]
+    alloc = HybridAllocator(B=B, W_v=W_v, fault_bounds=s)
+    alloc.allocate([129.44969783265216, 146.8294739863334, -23.785556165302424])
+    ref = exact_box(np.array(tau), np.array(B), -s, s, s, np.array(W_v))
+    np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-6)
+
+
 def test_a_jump_of_tau_skips_the_search_around_the_warm_pattern():
     """A step command (rest, then far outside, and back) goes to solve, not around the old pattern.
 
