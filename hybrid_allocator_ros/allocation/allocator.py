@@ -34,9 +34,10 @@ WV_COND_MAX = 1e4
 #: cancel terms of size |tau|, keep ~1e-10 of accuracy instead of losing it all at 1e16.
 TAU_FAR = 1e6
 #: The prepare() call of a fault state that computes all its free sets' maps at once
-#: (FaultState.build_sets): the third, so that a fault estimate replaced within a call or two
-#: never pays for them.
-SETS_AFTER = 3
+#: (FaultState.build_sets), and the tenure that marks a state as one that stays: the node calls
+#: prepare() once per wake-up, so a fault estimate replaced within a few wrenches (100 Hz
+#: beside wrenches at up to ~1 kHz) never pays for them, a fault that stays does once.
+SETS_AFTER = 16
 
 
 class AllocationResult:
@@ -270,7 +271,8 @@ class HybridAllocator:
         sl = s.tolist()
         key = tuple(sl)
         state = self._states.get(key)
-        if state is None:
+        built = state is None
+        if built:
             t_start = time.perf_counter()
             state = FaultState(self._Bn, s, self.u_min, self.u_max, self._weighting,
                                self.epsilon, compiled=self.compiled, layout=self._layout)
@@ -295,7 +297,9 @@ class HybridAllocator:
             if (self._tenure >= SETS_AFTER or not self._preparing) and not state.sets_built:
                 t_start = time.perf_counter()
                 state.build_sets()
-                self.last_build_seconds += time.perf_counter() - t_start
+                # The whole state's time: its build (none if it was cached) and its batch.
+                self.last_build_seconds = (self.last_build_seconds if built else 0.0) + \
+                    time.perf_counter() - t_start
             self._tenure = 0
         self._state = state
         self._fault_bounds = s

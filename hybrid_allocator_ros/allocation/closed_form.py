@@ -7,10 +7,12 @@ take each set's condition number from ``Layout``'s LAPACK SVD, see solver.py). `
 (end of the module) computes the
 free sets' maps of a fault state all at once with NumPy element-wise operations in the same
 order, which round alike: the same bits as the scalar code (tested), in a fraction of its time.
-So a fault state holds every free set's maps from the start, and a pattern met for the first
-time costs only ``pattern_rows``. What depends on B alone (the rank and conditioning of every
-set of columns, the facet normals of Phi, the weight-free part of the short sets) is in
-``Layout``, computed once per allocator.
+So a fault state that stays computes every free set's maps at once
+(solver.FaultState.build_sets), and a pattern met for the first time then costs only
+``pattern_rows``; a fault estimate's states compute the sets their calls meet, by the scalar
+code. What depends on B alone (the rank and conditioning of every set of columns, the facet
+normals of Phi, the weight-free part of the short sets) is in ``Layout``, computed once per
+allocator.
 
 Free sets that are rank-deficient (parallel thrusters) or whose normal matrix is not well
 conditioned (``PY_COND_MAX``) are left to the NumPy batch in solver.py (an SVD per set).

@@ -43,12 +43,14 @@ from LAPACK; their last bits follow the CPU's kernel. Decisions within those tol
 hence setpoints agreed under Prescott, SkylakeX and Haswell kernels (the golden tests run
 under two of them).
 
-A fault state costs every free set's maps (closed_form.batch_sets: NumPy element-wise, the
-same bits as the scalar closed form), the pseudoinverse and the gauge; a pattern's rows are
-built from its free set's maps the first time it is met (closed_form.pattern_rows, a few
-microseconds), or taken from an SVD batch over all 2^n free sets and 3^n patterns (built once
-per fault state and side of Phi when first needed) for rank-deficient or ill-conditioned free
-sets and the exhaustive step. Nothing is compiled per fault state or pattern (see codegen.py).
+A fault state costs the pseudoinverse and the gauge, and its free sets' maps: each set's
+when a call first meets it (the scalar closed form), until ``FaultState.build_sets``
+computes all of them at once (closed_form.batch_sets: NumPy element-wise, the same bits); a
+pattern's rows are built from its free set's maps the first time it is met
+(closed_form.pattern_rows, a few microseconds), or taken from an SVD batch over all 2^n free
+sets and 3^n patterns (built once per fault state and side of Phi when first needed) for
+rank-deficient or ill-conditioned free sets and the exhaustive step. Nothing is compiled per
+fault state or pattern (see codegen.py).
 
 Per call, a warm start goes first (``warm_step``): the previous pattern certified alone, its
 side of Phi proven without the gauge; failing that, the patterns near it, on the side the
@@ -529,8 +531,9 @@ class FaultState:
         """Return the flat coefficient tuple of pattern ``key`` (see codegen), cached.
 
         ``inside``: tau is in Phi (the stage-1 rows with W_v = I) or not (with W_v). The rows
-        are ``closed_form.pattern_rows`` of the free set's maps from the state's batch
-        (``closed_form.batch_sets``), or for a free set it does not solve the SVD batch's.
+        are ``closed_form.pattern_rows`` of the free set's maps (``_maps_of``: the scalar
+        closed form, or the state's batch once built), or for a free set it does not solve the
+        SVD batch's.
         """
         cache = self._patterns_in if inside else self._patterns_out
         c = cache.get(key)
@@ -707,7 +710,7 @@ class FaultState:
             # Proven clearly outside by one facet: no gauge; the pseudoinverse only if needed.
             f = tried[2]
             return self._chains(t0, t1, t2, tn, warm, f, False, False, None, None, tried[0],
-                                True, max_iterations, tol) + (False, f)
+                                warm[1] in tried[0], max_iterations, tol) + (False, f)
         if self._gauge_fn is not None:
             # The gauge first: outside Phi the pseudoinverse cannot be feasible, and is only
             # computed should the seeds below not certify (_chains).
@@ -751,7 +754,7 @@ class FaultState:
         else:
             first, visited = None, {}
         return self._chains(t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited,
-                            first is not None, max_iterations, tol) + (inner, f)
+                            first in visited, max_iterations, tol) + (inner, f)
 
     def warm_step(self, t0, t1, t2, tn, warm):
         """Certify the previous call's pattern, or one near it: (u, key, inside, c, f).
@@ -951,16 +954,18 @@ class FaultState:
         # Inside step_in (a clipped u: None, no proposal); its proposals are step's.
         step = self._step_in_fn if inner else self._step_fn
         budget = self.LOCAL_STEPS
+        clipped = set()                 # step_in's None: no proposal, not tried twice
         i = 0
         while i < len(queue) and budget:
             cand = queue[i]
             i += 1
-            if cand in visited:
+            if cand in visited or cand in clipped:
                 continue
             budget -= 1
             c = patterns.get(cand) or self.coefficients(cand, inner)
             out = step(t0, t1, t2, tn, cand, c)
             if out is None:
+                clipped.add(cand)
                 continue
             if out.__class__ is list:
                 if not inner:
@@ -984,8 +989,8 @@ class FaultState:
                 max_iterations, tol):
         """Continue ``solve`` after the steps already taken (``visited``, see below).
 
-        ``taken``: the first chain's first step was taken (by solve or warm_step), and counts
-        against its PDAS_STEPS.
+        ``taken``: the first chain's first pattern was stepped (by solve or warm_step: it is in
+        ``visited``), which counts against its PDAS_STEPS.
         """
         lo, hi = self.lo, self.hi
         seed = self.facet_keys[f] if inside is False else ukey
