@@ -267,14 +267,15 @@ class HybridAllocator:
         Raises ValueError for a wrong length, NaN, a value outside [0, 1], or a state whose
         conditioning makes an exact allocation impossible; the state in force is then kept.
         """
-        s = check_fault_bounds(fault_bounds, self.n)
-        sl = s.tolist()
+        # Python floats (check_fault_bounds' checks, no NumPy for a list: a fault estimate's
+        # message arrives as one, and each NumPy call costs it in a cold cache).
+        sl = fault_bounds_list(fault_bounds, self.n)
         key = tuple(sl)
         state = self._states.get(key)
         built = state is None
         if built:
             t_start = time.perf_counter()
-            state = FaultState(self._Bn, s, self.u_min, self.u_max, self._weighting,
+            state = FaultState(self._Bn, sl, self.u_min, self.u_max, self._weighting,
                                self.epsilon, compiled=self.compiled, layout=self._layout)
             self.last_build_seconds = time.perf_counter() - t_start
             self.fault_state_builds += 1
@@ -302,14 +303,13 @@ class HybridAllocator:
                     time.perf_counter() - t_start
             self._tenure = 0
         self._state = state
-        self._fault_bounds = s
         self._fault_key = key
         self._alive = tuple(x > DEAD_BOUND for x in sl)
 
     @property
     def fault_bounds(self):
-        """Return the fault bounds s_i in force (a copy)."""
-        return self._fault_bounds.copy()
+        """Return the fault bounds s_i in force (a new array)."""
+        return np.array(self._fault_key)
 
     @property
     def fault_bounds_tuple(self):
@@ -324,7 +324,8 @@ class HybridAllocator:
         if m is None:
             # On demand: a fault estimate that changes every cycle need not pay for it.
             m = st.manoeuvrability = attainable_volume(
-                self._Bn, self._fault_bounds, self.u_min, self.u_max) / self._healthy_volume
+                self._Bn, np.array(self._fault_key), self.u_min, self.u_max) / \
+                self._healthy_volume
         return m
 
     @property
