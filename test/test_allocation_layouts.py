@@ -37,6 +37,20 @@ def layout(n, rng, yaw_factor=1.0):
     return B, u_min
 
 
+def random_state(rng, n, seed, weak, s_min):
+    """Return (B, u_min, s, W_v): a random layout, its fault bounds and W_v.
+
+    A share ``weak`` of the s_i in [s_min, 1], one thruster dead when seed % 3 == 0; W_v full
+    positive definite for odd seeds, else None.
+    """
+    B, u_min = layout(n, rng)
+    s = np.where(rng.random(n) < weak, rng.uniform(s_min, 1.0, n), 1.0)
+    if seed % 3 == 0:
+        s[rng.integers(n)] = 0.0
+    A = rng.normal(size=(3, 3))
+    return B, u_min, s, (A @ A.T + 0.1 * np.eye(3) if seed % 2 else None)
+
+
 def bounds(s, u_min, u_max):
     s = np.asarray(s, float)
     return s * np.asarray(u_min, float), s * np.asarray(u_max, float)
@@ -685,13 +699,7 @@ def test_warm_step_gives_what_the_full_path_gives_on_random_states(seed):
     in every call, and a region differing only within 1e-9 of dPhi (where either is right).
     """
     rng = np.random.default_rng(3100 + seed)
-    n = int(rng.integers(3, 7))
-    B, u_min = layout(n, rng)
-    s = np.where(rng.random(n) < 0.3, rng.uniform(0.01, 1.0, n), 1.0)
-    if seed % 3 == 0:
-        s[rng.integers(n)] = 0.0
-    A = rng.normal(size=(3, 3))
-    W_v = A @ A.T + 0.1 * np.eye(3) if seed % 2 else None
+    B, u_min, s, W_v = random_state(rng, int(rng.integers(3, 7)), seed, 0.3, 0.01)
     try:
         fast = HybridAllocator(B=B, u_min=u_min, W_v=W_v, fault_bounds=s)
     except ValueError:
@@ -1215,13 +1223,7 @@ def test_a_free_sets_maps_by_the_scalar_closed_form_are_the_batchs_bits(seed):
     """
     from hybrid_allocator_ros.allocation.solver import FaultState
     rng = np.random.default_rng(5200 + seed)
-    n = 3 + seed % 4
-    B, u_min = layout(n, rng)
-    s = np.where(rng.random(n) < 0.5, rng.uniform(0.05, 1.0, n), 1.0)
-    if seed % 3 == 0:
-        s[rng.integers(n)] = 0.0
-    A = rng.normal(size=(3, 3))
-    W_v = A @ A.T + 0.1 * np.eye(3) if seed % 2 else None
+    B, u_min, s, W_v = random_state(rng, 3 + seed % 4, seed, 0.5, 0.05)
     try:
         alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
         st = FaultState(alloc._Bn, s, alloc.u_min, alloc.u_max, alloc._weighting, alloc.epsilon,
