@@ -808,15 +808,15 @@ def test_solve_redoes_no_step_the_warm_start_took():
     assert handed > 0
 
 
-@pytest.mark.xfail(strict=True, reason='known defect, open: the near band is too narrow here')
-def test_known_defect_just_beyond_the_near_band_a_warm_call_certifies_another_pattern():
+def test_just_beyond_the_near_band_an_ill_conditioned_W_v_certifies_one_pattern_only():
     """A review's fuzz (seed 1942): tau 1.3e-9 outside dPhi, W_v full (cond 71), three alive.
 
     The previous call was in the near band (9.9e-10 outside: the W_v = I rows decide); this
-    one is just beyond it, where the W_v rows decide, and there two patterns pass their
-    certificate: the stage-1 gradients are of the residual's size, ~1e-9, within their
-    round-off allowance. The cold call finds the reference's, the warm one the other, 3e-3
-    away in u (a setpoint step later in that run). Strict: it fails once fixed.
+    one is just beyond it, where the W_v rows decide. The warm pattern's stage-1 gradient has
+    the wrong sign, 5.2e-10 (exact: rational arithmetic), but its round-off allowance was
+    2.5e-9 when W_v's factor on the free set's condition was bounded by cond W_v = 68: the
+    warm call certified it, 3e-3 away in u (a setpoint step later in that run). The set's
+    own cond(W_v B_F) is 2.6 (``wv_factors``), an allowance of ~2e-12: only the optimum passes.
     """
     B = [[25.23219557708897, -26.6048701553039, -67.73660126458049, 53.126417569380976],
          [-11.560529353313996, -78.27365499683226, -93.76336265456416, 27.076783428508325],
@@ -830,6 +830,35 @@ def test_known_defect_just_beyond_the_near_band_a_warm_call_certifies_another_pa
     alloc.allocate([129.44969783265216, 146.8294739863334, -23.785556165302424])
     ref = exact_box(np.array(tau), np.array(B), -s, s, s, np.array(W_v))
     np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-6)
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_w_v_factor_on_a_short_set_s_condition_is_its_own(seed):
+    """wv_factors against NumPy's SVD: cond(W_v B_F) / cond(B_F), at least 1, per set of two.
+
+    The allocator's normalised B and W_v; sets of one column and of three or more have
+    factor 1. The factor never exceeds cond W_v (the bound used before), and on random
+    layouts it is mostly far below it.
+    """
+    rng = np.random.default_rng(1700 + seed)
+    n = 3 + seed % 4
+    B, _ = layout(n, rng)
+    A = rng.normal(size=(3, 3))
+    alloc = HybridAllocator(B=B, W_v=A @ A.T + 0.01 * np.eye(3))
+    lay, Wn = alloc._layout, alloc._Wn
+    got = alloc._state._wv_factor
+    Bn = np.array(lay.cols).T
+    below = 0
+    for m, members in enumerate(lay.members):
+        if len(members) == 2:
+            cols = list(members)
+            want = max(1.0, np.linalg.cond(Wn @ Bn[:, cols]) / np.linalg.cond(Bn[:, cols]))
+            assert got[m] == pytest.approx(want, rel=1e-9), members
+            assert got[m] <= np.linalg.cond(Wn) * (1 + 1e-9)
+            below += got[m] < 0.5 * np.linalg.cond(Wn)
+        else:
+            assert got[m] == 1.0
+    assert below > 0
 
 
 def test_a_jump_of_tau_skips_the_search_around_the_warm_pattern():

@@ -176,7 +176,6 @@ class HybridAllocator:
                 f'round-off of its largest, so no exact allocation is possible; got {W_v!r}')
         # Scaled by its largest entry (not its 2-norm, an SVD): the same bits on every CPU.
         self._Wn = Wn / float(np.abs(Wn).max())
-        self._wv_cond = float(sv[0] / sv[-1])
         self._layout = Layout(self._Bn, RANK_CUT)
         if self.compiled:
             # Every size a fault state can leave (thrusters out), compiled now and once per
@@ -186,7 +185,7 @@ class HybridAllocator:
                 codegen.compiled('pseudoinverse', na)
                 if na >= 3:
                     codegen.compiled('gauge', na * (na - 1) // 2)
-        self._weighting = weighting(self._Wn, self._wv_cond)
+        self._weighting = weighting(self._Wn)
         self.mode = _check_mode(mode)
         self._approximate = mode != 'least_squares'
         self.warm_start = bool(warm_start)
