@@ -1361,22 +1361,28 @@ def test_prepare_with_no_budget_builds_nothing():
 
 
 @pytest.mark.parametrize('n', [3, 4, 6])
-def test_around_lists_each_pattern_within_two_thrusters_once_nearest_first(n):
-    """_around: (both sides) the key on the other; one-thruster changes, own side first; two."""
+def test_around_lists_each_pattern_within_two_moves_once_nearest_first(n):
+    """_around: (both sides) the key on the other; one-thruster moves, own side first; two.
+
+    A move is what the step rule does to a thruster: saturated to free, free to either
+    bound; never from one bound to the other (no smooth command goes there without free).
+    """
     from hybrid_allocator_ros.allocation.solver import _around
     key = tuple(itertools.islice(itertools.cycle((1, 0, -1)), n))
+    ways = [2 if k == 0 else 1 for k in key]
     for both in (False, True):
         got = list(_around(key, True, both))
         assert len(got) == len(set(got))
         dist = [(_distance(k, key), side) for k, side in got]
-        want = ([(0, False)] if both else []) + [(1, True)] * (2 * n)
+        want = ([(0, False)] if both else []) + [(1, True)] * sum(ways)
         if both:
-            want += [(1, False)] * (2 * n)
-        pairs = 4 * n * (n - 1) // 2
+            want += [(1, False)] * sum(ways)
+        pairs = sum(a * b for a, b in itertools.combinations(ways, 2))
         want += [(2, True)] * pairs + ([(2, False)] * pairs if both else [])
         assert dist == want
         assert {k for k, side in got if side} == {
-            k for k in itertools.product((-1, 0, 1), repeat=n) if 1 <= _distance(k, key) <= 2}
+            k for k in itertools.product((-1, 0, 1), repeat=n) if 1 <= _distance(k, key) <= 2
+            and all(a * b != -1 for a, b in zip(k, key))}
 
 
 @pytest.mark.parametrize('W_v', [None, [1.0, 10.0, 1.0]])

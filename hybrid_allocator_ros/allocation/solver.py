@@ -1144,9 +1144,13 @@ def _around(key, inside, both):
     With ``both`` (W_v != I: two rows sides), ``key`` on the other side; the patterns that
     differ from ``key`` in one thruster on its own side (``inside``), then (``both``) on the
     other; then the ones that differ in two thrusters, on its side and then on the other.
+    A thruster changes as the step rule moves it (a saturated one is freed, a free one
+    saturates at either bound), never from one bound to the other: a smooth command goes
+    through free, and the patterns left out (a third of them, two thirds of the changes of
+    two at a vertex) are rows prepare would build in vain.
     """
     n = len(key)
-    others = [tuple(v for v in (-1, 0, 1) if v != k) for k in key]
+    others = [(-1, 1) if k == 0 else (0,) for k in key]
     one = [key[:i] + (v,) + key[i + 1:] for i in range(n) for v in others[i]]
     sides = (inside, not inside) if both else (inside,)
     if both:
