@@ -17,6 +17,7 @@ from hybrid_allocator_ros.allocation import (attainable_halfspaces, attainable_v
                                              codegen, HybridAllocator, manoeuvrability,
                                              OutputStage, polytope_faces, polytope_volume,
                                              pseudoinverse_region_volume)
+from hybrid_allocator_ros.allocation import solver  # noqa: E402
 from hybrid_allocator_ros.allocation.allocator import TAU_FAR  # noqa: E402
 from hypothesis import given, settings, strategies as st  # noqa: E402
 import numpy as np  # noqa: E402
@@ -1210,6 +1211,81 @@ def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     assert runs[True][1] < runs[False][1] / 4, (runs[True][1], runs[False][1])
 
 
+def test_search_steps_a_built_candidate_before_one_whose_rows_it_would_build():
+    """_search: a candidate with no rows yet waits until the built ones listed are spent.
+
+    From (1, 1, 0, 0), whose update frees both, the candidates are (0, 1, 0, 0), (1, 0, 0, 0)
+    and the update (0, 0, 0, 0). Only the latter two have rows; tau is in Phi_p, so the
+    all-free pattern is the optimum: (1, 0, 0, 0) is stepped, then (0, 0, 0, 0) certifies,
+    and (0, 1, 0, 0) is neither built nor stepped.
+    """
+    rng = np.random.default_rng(1900)
+    B, u_min = layout(4, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min)
+    st = alloc._state
+    t0, t1, t2 = (0.05 * np.abs(B).sum(axis=1) * np.array(alloc._row_scale)).tolist()
+    tn = max(abs(t0), abs(t1), abs(t2))
+    st.coefficients((1, 0, 0, 0), True)
+    assert (0, 1, 0, 0) not in st._patterns_in and (0, 0, 0, 0) in st._patterns_in
+    stepped = []
+    step_in = st._step_in_fn
+
+    def logged(*args):
+        stepped.append(args[4])
+        return step_in(*args)
+    st._step_in_fn = logged
+    g, f = st._gauge_fn(t0, t1, t2, st._gauge_c)
+    got = st._search(t0, t1, t2, tn, {(1, 1, 0, 0): (0, 0, 0, 0)}, None, True, g, f)
+    assert stepped == [(1, 0, 0, 0), (0, 0, 0, 0)] and got[1] == (0, 0, 0, 0)
+    assert (0, 1, 0, 0) not in st._patterns_in
+    np.testing.assert_allclose(st.expand(got[0]), pinv_w(B, np.ones(4)) @ (
+        np.array([t0, t1, t2]) / np.array(alloc._row_scale)), atol=1e-12)
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_prepare_builds_first_the_pattern_tau_s_motion_leads_to(seed):
+    """prepare() extrapolates tau's motion: the thruster about to saturate is built first.
+
+    tau moves along a line from rest; the pseudoinverse saturates the last thruster (the
+    columns reordered so) at the fifth call after it. With one pattern built per prepare(),
+    the plain order (thruster by thruster) has not reached it by then and the call builds its
+    rows; with the motion extrapolated (``FaultState._predict``) it was built at the first
+    prepare() that knew the motion. Both give the same u, the exact reference's.
+    """
+    rng = np.random.default_rng(1800 + seed)
+    B, u_min = layout(6, rng)
+    while True:
+        # Along alpha d, thruster i reaches its bound at alpha_i; the first to do so (well
+        # before the second) goes last.
+        d = rng.normal(size=3)
+        x = pinv_w(B, np.ones(6)) @ d
+        alpha = np.where(x > 0, 1.0, -u_min) / np.abs(x)
+        if np.sort(alpha)[1] > 1.2 * alpha.min():
+            break
+    order = np.argsort(alpha)
+    order = np.r_[order[1:], order[0]]
+    B, u_min, a_star = B[:, order], u_min[order], alpha.min()
+    # Four steps to 0.95 of the way, the fifth just past it (the others stay free).
+    taus = [k * 0.95 / 4 * a_star * d for k in range(5)] + [1.002 * a_star * d]
+    built = {}
+    for plain in (False, True):
+        alloc = HybridAllocator(B=B, u_min=u_min)
+        st = alloc._state
+        if plain:
+            st._predict = lambda *args: solver._MISSING
+        calls = []
+        for tau in taus:
+            before = st.rows_built()
+            r = alloc.allocate(tau)
+            calls.append(st.rows_built() - before)
+            alloc.prepare(max_patterns=1)
+        assert r.region == 'fixed_point' and alloc._warm[1] == (0,) * 5 + (1 if x[order[-1]] > 0
+                                                                           else -1,)
+        np.testing.assert_allclose(r.u, exact_box(taus[-1], B, u_min, np.ones(6)), atol=1e-9)
+        built[plain] = calls
+    assert built[True][5] == 1 and built[False][5] == 0, built
+
+
 @pytest.mark.parametrize('W_v', [None, [1.0, 0.3, 2.0]])
 def test_prepare_of_a_fresh_allocator_starts_at_rest_and_completes(W_v):
     """A fresh allocator's prepare() allocates tau = 0, then builds around its pattern.
@@ -1383,6 +1459,13 @@ def test_around_lists_each_pattern_within_two_moves_once_nearest_first(n):
         assert {k for k, side in got if side} == {
             k for k in itertools.product((-1, 0, 1), repeat=n) if 1 <= _distance(k, key) <= 2
             and all(a * b != -1 for a, b in zip(k, key))}
+        # A predicted update of two thrusters: its single changes, then itself, each side.
+        ahead = (0, 1) + key[2:]
+        lead = [(0,) + key[1:], key[:1] + (1,) + key[2:], ahead]
+        sides = (True, False) if both else (True,)
+        first = [(k, side) for k in lead for side in sides]
+        got_ahead = list(_around(key, True, both, ahead))
+        assert got_ahead[:len(first)] == first and got_ahead[len(first):] == got
 
 
 @pytest.mark.parametrize('W_v', [None, [1.0, 10.0, 1.0]])

@@ -195,6 +195,8 @@ class HybridAllocator:
         self._warm = None
         # The tau prepare() allocates to start warm (see there): at first, the vehicle at rest.
         self._carry = (0.0, 0.0, 0.0)
+        # The warm call's tau at the last prepare(): with the next one, tau's motion (there).
+        self._last_tau = None
         self._state = None
         # prepare() calls with the state in force (see set_fault_bounds): the first state is
         # taken to stay. _preparing: prepare() has been called.
@@ -339,7 +341,7 @@ class HybridAllocator:
 
     def reset(self):
         """Forget the warm start."""
-        self._warm = self._carry = None
+        self._warm = self._carry = self._last_tau = None
 
     def prepare(self, max_patterns=4):
         """Build ahead the rows of the patterns the next calls may move to; return how many.
@@ -349,7 +351,9 @@ class HybridAllocator:
         rows inside that call (7-10 us in a cold cache, several times a warm call); a smooth
         command moves from the warm pattern to one of its one-thruster neighbours, so these
         are built here instead, at most ``max_patterns`` per call (~3-5 us each), until the
-        neighbourhood is complete.
+        neighbourhood is complete. The first built are those of the pattern the warm one's
+        step proposes a few calls ahead, tau's motion since the last prepare() extrapolated
+        (``FaultState.prepare``).
 
         With no warm start, after a change of fault state (which drops it), the last call's
         tau is first allocated again in the new state (before the first call: tau = 0), so
@@ -390,7 +394,8 @@ class HybridAllocator:
             # A warm start of its own: a tau carried from before it (the construction's, one
             # carried to an earlier state) is stale, and set_fault_bounds takes this one's.
             self._carry = None
-        return built + self._state.prepare(warm[1], not warm[2], max_patterns)
+        last, self._last_tau = self._last_tau, warm[6:]
+        return built + self._state.prepare(warm[1], not warm[2], max_patterns, warm, last)
 
     # -- allocation ------------------------------------------------------------------------
     def allocate(self, tau):

@@ -74,6 +74,9 @@ from .geometry import DEAD_BOUND
 #: matrix (the coefficients' own relative error is ~ kappa * eps); 64 eps is the margin.
 REL = 64 * float(np.finfo(float).eps)
 
+#: How many times tau's last motion prepare() extrapolates to find the next pattern
+#: (FaultState._predict).
+PREDICT = (1.0, 2.0, 4.0, 8.0)
 #: A move of tau (|d tau|_1) since the warm call beyond JUMP times Phi's extent is a jump, where
 #: warm_step leaves the search for solve (FaultState._jumped).
 JUMP = 0.1
@@ -639,7 +642,7 @@ class FaultState:
         return len(self._patterns_in) + (0 if self._patterns_out is self._patterns_in
                                          else len(self._patterns_out))
 
-    def prepare(self, key, inside, budget):
+    def prepare(self, key, inside, budget, warm=None, last=None):
         """Build the rows of the patterns around ``key`` not built yet; return how many.
 
         Idle work (``HybridAllocator.prepare``): a pattern met for the first time pays its
@@ -651,7 +654,8 @@ class FaultState:
         the last call for ``key`` stopped; ``key`` is marked done once none is left. Patterns
         whose free set only the SVD batch solves are left alone (that batch is built when a
         call needs it, not ahead). What a call returns does not change, only when the rows
-        are computed.
+        are computed. Given the warm start with key (``warm``, as warm_step takes it) and the
+        tau of an earlier one (``last``), the patterns ``_predict`` names go first.
         """
         side = inside or self._identity_W
         done = self._prepared_in if inside else self._prepared_out
@@ -662,7 +666,14 @@ class FaultState:
         cursors = self._cursors
         around = cursors.get((key, side))
         if around is None:
-            around = cursors[(key, side)] = _around(key, inside, not self._identity_W)
+            ahead = self._predict(warm, last)
+            if ahead is _MISSING:
+                # No motion of tau to go by (a first call, a fault change's re-warm): this
+                # call builds in the plain order, the next starts the cursor with a motion.
+                around = _around(key, inside, not self._identity_W)
+            else:
+                around = cursors[(key, side)] = _around(key, inside, not self._identity_W,
+                                                        ahead)
         caches = (self._patterns_out, self._patterns_in)
         maps_of, free_id, index = self._maps_of, self._free_id, self._index
         identity = self._identity_W
@@ -676,8 +687,33 @@ class FaultState:
             if built == budget:
                 return built
         done.add(key)
-        del cursors[(key, side)]
+        cursors.pop((key, side), None)
         return built
+
+    def _predict(self, warm, last):
+        """Return the update the warm pattern's step proposes a few calls ahead, or None.
+
+        tau's motion from ``last`` to the warm call's, extrapolated PREDICT times: the first
+        proposal met names the thrusters a smooth command changes next, a crossing of dPhi
+        included (the patterns prepare then builds first, on both rows sides). None: the
+        pattern holds that far, or its rows are not at hand; ``_MISSING``: no motion known.
+        """
+        if warm is None or last is None:
+            return _MISSING
+        c = warm[4]
+        t0, t1, t2 = warm[6], warm[7], warm[8]
+        d0, d1, d2 = t0 - last[0], t1 - last[1], t2 - last[2]
+        if not (d0 or d1 or d2):
+            return _MISSING
+        if c is None:
+            return None
+        step = self._step_fn if warm[2] else self._step_in_fn
+        for k in PREDICT:
+            a0, a1, a2 = t0 + k * d0, t1 + k * d1, t2 + k * d2
+            out = step(a0, a1, a2, max(abs(a0), abs(a1), abs(a2)), warm[1], c)
+            if out.__class__ is not list:
+                return out
+        return None
 
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
@@ -856,13 +892,17 @@ class FaultState:
             return out, key, False, c, f
         if self._jumped(t0, t1, t2, warm):
             return _JUMPED
-        # The update next, unless prepare() built key's single changes and not it (mostly a
-        # change of several thrusters): then the search tries those first.
-        c = patterns.get(out)
-        if c is None:
-            if _successors(key, out)[0] in patterns:
-                return self._search(t0, t1, t2, tn, {key: out}, None, False, None, f)
-            c = self.coefficients(out, False)
+        # An update of one thruster next; of several, the search, its single changes first,
+        # ranked by the stage-1 gradient (_successors): on random layouts' smooth commands
+        # the top-ranked one was the optimum in 22 of 34 such failures, the update in 5.
+        changes = 0
+        for a, b in zip(key, out):
+            if a != b:
+                changes += 1
+        if changes > 1:
+            return self._search(t0, t1, t2, tn, {key: out},
+                                _successors(key, out, c, t0, t1, t2), False, None, f)
+        c = patterns.get(out) or self.coefficients(out, False)
         nxt = step(t0, t1, t2, tn, out, c)
         if nxt.__class__ is list:
             return nxt, out, False, c, f
@@ -947,23 +987,47 @@ class FaultState:
             # Within TOL_NEAR outside dPhi: solve decides (its region is 'outside').
             return None, visited, side, g, f
         patterns = self._patterns_in if inner else self._patterns_out
+        # Breadth first, each failed pattern's successors listed only once the queue before
+        # them is spent: most searches certify within the first few, and listing (and, outside,
+        # ranking) the rest is most of a search's own time.
         if queue is None:
             queue = list(lead)
-            for key, out in visited.items():
-                queue += _successors(key, out, None if inner else patterns.get(key),
-                                     t0, t1, t2)
+            pending = [(key, out, None if inner else patterns.get(key))
+                       for key, out in visited.items()]
+        else:
+            pending = []
         # Inside step_in (a clipped u: None, no proposal); its proposals are step's.
         step = self._step_in_fn if inner else self._step_fn
         budget = self.LOCAL_STEPS
         clipped = set()                 # step_in's None: no proposal, not tried twice
-        i = 0
-        while i < len(queue) and budget:
+        # A candidate whose rows are not built (prepare() builds those within two thrusters
+        # of the warm pattern) costs several steps' time to build: it waits until the built
+        # ones listed are spent, once.
+        later = []
+        i = p = 0
+        while budget:
+            if i == len(queue):
+                if p < len(pending):
+                    key, out, c = pending[p]
+                    p += 1
+                    queue += _successors(key, out, c, t0, t1, t2)
+                elif later:
+                    queue += later
+                    later = None
+                else:
+                    break
+                continue
             cand = queue[i]
             i += 1
             if cand in visited or cand in clipped:
                 continue
+            c = patterns.get(cand)
+            if c is None:
+                if later is not None:
+                    later.append(cand)
+                    continue
+                c = self.coefficients(cand, inner)
             budget -= 1
-            c = patterns.get(cand) or self.coefficients(cand, inner)
             out = step(t0, t1, t2, tn, cand, c)
             if out is None:
                 clipped.add(cand)
@@ -975,7 +1039,7 @@ class FaultState:
                     return out, cand, True, c, None
                 break
             visited[cand] = out
-            queue += _successors(cand, out, None if inner else c, t0, t1, t2)
+            pending.append((cand, out, None if inner else c))
         return None, visited, side, g, f
 
     def _spanning(self, key):
@@ -1138,21 +1202,31 @@ def _successors(key, out, c=None, t0=0.0, t1=0.0, t2=0.0):
 _ZEROS6 = [0.0] * 6
 
 
-def _around(key, inside, both):
+def _around(key, inside, both, ahead=None):
     """Yield (pattern, rows side) around ``key`` in the order ``FaultState.prepare`` builds.
 
-    With ``both`` (W_v != I: two rows sides), ``key`` on the other side; the patterns that
-    differ from ``key`` in one thruster on its own side (``inside``), then (``both``) on the
-    other; then the ones that differ in two thrusters, on its side and then on the other.
-    A thruster changes as the step rule moves it (a saturated one is freed, a free one
-    saturates at either bound), never from one bound to the other: a smooth command goes
-    through free, and the patterns left out (a third of them, two thirds of the changes of
-    two at a vertex) are rows prepare would build in vain.
+    Given a predicted update ``ahead`` (``FaultState._predict``), its single changes and
+    then itself if it changes two, on each side. Then, with ``both`` (W_v != I: two rows
+    sides), ``key`` on the other side; the patterns that differ from ``key`` in one thruster
+    on its own side (``inside``), then (``both``) on the other; then the ones that differ in
+    two thrusters, on its side and then on the other. A thruster changes as the step rule
+    moves it (a saturated one is freed, a free one saturates at either bound), never from
+    one bound to the other: a smooth command goes through free, and the patterns left out
+    (a third of them, two thirds of the changes of two at a vertex) are rows prepare would
+    build in vain.
     """
     n = len(key)
+    sides = (inside, not inside) if both else (inside,)
+    if ahead is not None:
+        lead = [key[:i] + (b,) + key[i + 1:] for i, (a, b) in enumerate(zip(key, ahead))
+                if a != b]
+        if len(lead) == 2:
+            lead.append(ahead)          # further, it is the rows of a pattern seldom taken
+        for cand in lead:
+            for side in sides:
+                yield cand, side
     others = [(-1, 1) if k == 0 else (0,) for k in key]
     one = [key[:i] + (v,) + key[i + 1:] for i in range(n) for v in others[i]]
-    sides = (inside, not inside) if both else (inside,)
     if both:
         # A call that crosses dPhi certifies key on the other side first (warm_step).
         yield key, not inside
