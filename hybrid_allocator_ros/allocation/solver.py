@@ -892,14 +892,20 @@ class FaultState:
             return out, key, False, c, f
         if self._jumped(t0, t1, t2, warm):
             return _JUMPED
-        # An update of one thruster next; of several, the search, its single changes first,
-        # ranked by the stage-1 gradient (_successors): on random layouts' smooth commands
-        # the top-ranked one was the optimum in 22 of 34 such failures, the update in 5.
-        changes = 0
+        # The update next when it changes one thruster, or swaps two (one freed, one
+        # saturated: along dPhi from a facet or edge to the next); otherwise the search, its
+        # single changes first, ranked by the stage-1 gradient (_successors). Counted on
+        # random layouts' smooth commands (108 such failures): of the swaps the update was
+        # the optimum in 9 of 17, the top single in 5; of the others the top single in 63 of
+        # 91, the update in 4.
+        freed = saturated = 0
         for a, b in zip(key, out):
             if a != b:
-                changes += 1
-        if changes > 1:
+                if b:
+                    saturated += 1
+                else:
+                    freed += 1
+        if freed + saturated > 1 and not freed == saturated == 1:
             return self._search(t0, t1, t2, tn, {key: out},
                                 _successors(key, out, c, t0, t1, t2), False, None, f)
         c = patterns.get(out) or self.coefficients(out, False)
