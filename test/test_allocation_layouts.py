@@ -833,6 +833,38 @@ def test_just_beyond_the_near_band_an_ill_conditioned_W_v_certifies_one_pattern_
     np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-6)
 
 
+@pytest.mark.parametrize('compiled', [True, False])
+def test_a_short_set_moved_to_the_closed_form_by_its_own_w_v_factor_keeps_a_sign_test(compiled):
+    """A targeted fuzz (r7, case 3870): tau 1.4e-7 outside an edge of Phi, W_v full (cond 1e3).
+
+    One cold call. The pattern with the free set {1, 2} has a stage-1 gradient of the wrong
+    sign on thruster 3 (exact: rational arithmetic); it is 6.9e-5 from tau in J1 where the
+    optimum is 1.4e-8. The bound cond W_v * cond B_F leaves the set to the SVD batch
+    (REL * kappa: allowance 3e-11, the sign seen). Routed by its own factor (3.9), as for a
+    while, the closed form served it, whose REL * kappa^2 allowance (1e-9) let the wrong sign
+    pass: u 0.12 off (7.5e-2 of the bounds' span; setpoints 3 to 12 steps). So the bound
+    routes a set, and its own factor sizes the closed form's allowance.
+    """
+    B = [[59.94685624093166, 52.7139365947767, 20.400877040170922, -143.1102059464776,
+          -9.670441936515193, -9.783719832382518],
+         [4.22083902549061, -85.02523589476833, -75.43132859466489, -136.2998050826055,
+          -27.929673720978606, -36.555062358153194],
+         [41.73579459199644, 21.691300410867623, 16.0598667969715, 5.725062034898796,
+          0.8326123202758929, -20.08229630210941]]
+    W_v = [[0.1480748872484391, -0.01003404604455565, -0.43091615482910944],
+           [-0.01003404604455565, 0.003898477598861737, 0.025755558236437763],
+           [-0.43091615482910944, 0.025755558236437763, 1.267320336116127]]
+    u_min = [-0.41434194318676465, -0.7269561535056847, -0.9686128734020507,
+             -0.47465781089164727, -0.643717987864723, -0.5819690132604096]
+    u_max = [0.7017318437852664, 0.3111035880850014, 0.5412316072734933, 0.9090388477980451,
+             0.9017080721304152, 0.5020531731241928]
+    tau = [-20.096211500807037, 135.44957675559766, -56.263511383517915]
+    alloc = HybridAllocator(B=B, W_v=W_v, u_min=u_min, u_max=u_max, compiled=compiled)
+    ref = exact_box(np.array(tau), np.array(B), np.array(u_min), np.array(u_max),
+                    W_v=np.array(W_v))
+    np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-6)
+
+
 @pytest.mark.parametrize('seed', range(6))
 def test_w_v_factor_on_a_short_set_s_condition_is_its_own(seed):
     """wv_factors against NumPy's SVD: cond(W_v B_F) / cond(B_F), at least 1, per set of two.

@@ -185,7 +185,7 @@ class HybridAllocator:
                 codegen.compiled('pseudoinverse', na)
                 if na >= 3:
                     codegen.compiled('gauge', na * (na - 1) // 2)
-        self._weighting = weighting(self._Wn)
+        self._weighting = weighting(self._Wn, float(sv[0] / sv[-1]))
         self.mode = _check_mode(mode)
         self._approximate = mode != 'least_squares'
         self.warm_start = bool(warm_start)

@@ -402,7 +402,7 @@ class _Tables:
     before it.
     """
 
-    __slots__ = ('sides', 'na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx',
+    __slots__ = ('sides', 'na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx', 'kb',
                  'extra', 'fills', 'BBF', 'X3', 'aBF', 'aBg', 'absQ', 'LS', 'slot', 'CD', 'KK',
                  'LS0')
 
@@ -428,10 +428,12 @@ def _tables(layout, alive, sides, masks):
     # cond_bound is 1 for the empty set: its weights' max and min taken as 1, its cond as 1.
     t.fills = np.array([np.where(empty, 1.0, 0.0), np.where(empty, 1.0, np.inf)])[:, :, None]
     t.cond1 = np.where(empty, 1.0, cond)
-    # W_v's factor on a short set's condition (wv_factors; 1 inside Phi): (sides, S).
+    # W_v's factor on a short set's condition: its bound cond W_v for the routing (ok), its
+    # own (wv_factors) for the round-off; 1 inside Phi. (sides, 1) and (sides, S).
+    t.kb = np.array([side[3] for side in sides])[:, None]
+    t.extra = bool((t.kb != 1.0).any())
     t.kx = np.array([np.ones(S) if side[0] else np.array(wv_factors(layout, side[1]))[gmask]
                      for side in sides])
-    t.extra = not all(side[0] for side in sides)
     t.condx = cond * t.kx
     Bc = np.array([layout.cols[i] for i in alive])                    # (na, 3)
     aB = np.abs(Bc)
@@ -451,7 +453,7 @@ def _tables(layout, alive, sides, masks):
     t.LS0 = LS0 = np.zeros((ns, na, 2, 2, 3, S))
     t.CD = np.zeros((ns, 2, na, 2, S))
     t.KK = np.zeros((ns, 2, 1, 2, 3, S))
-    for k, (plain, Q, absQ) in enumerate(sides):
+    for k, (plain, Q, absQ, _) in enumerate(sides):
         lrow, slots, Kg, Kag, Gg, Gag, Cg, Dg = _ls_arrays(layout, plain, Q, absQ)
         al = np.array(alive)
         g = np.where(ls, lrow[gmask], 0)
@@ -484,10 +486,11 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
 
     ``alive`` the alive thrusters (a tuple of columns of ``layout``), ``w`` their weights,
-    ``sides`` a tuple of (plain, Q, absQ) (the same object for every state of ``layout``:
-    what is derived from it is cached): whether the stage-1 weighting is the identity, the
-    weighting and its magnitude (``IDENTITY`` inside Phi; outside, a set short of R^3 takes
-    W_v's factor on its condition, ``wv_factors``); ``masks`` the free
+    ``sides`` a tuple of (plain, Q, absQ, cond) (the same object for every state of
+    ``layout``: what is derived from it is cached): whether the stage-1 weighting is the
+    identity, the weighting and its magnitude (``IDENTITY`` inside Phi), and the bound cond
+    W_v on the factor W_v puts on a short set's condition, which routes the set (the set's
+    own factor, ``wv_factors``, sizes its round-off; both 1 inside Phi); ``masks`` the free
     sets (solver._layout), ``rel_factor`` REL.
 
     Returns {plain: (flat (S, 12 na), ok (S,), rel (S,))}: per set and thruster i,
@@ -505,7 +508,7 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     # cond_bound of every set: its own weights enter through sqrt(w_max / w_min).
     ws = np.where(t.F, wv, t.fills)                                   # (2, S, na)
     kappa0 = t.cond1 * np.sqrt(ws[0].max(axis=1) / ws[1].min(axis=1))
-    kappa = np.where(t.short, kappa0 * t.kx, kappa0) if t.extra else kappa0
+    kappa = np.where(t.short, kappa0 * t.kb, kappa0) if t.extra else kappa0
     ok = t.rank_ok & (kappa <= PY_COND_MAX)
     kr = np.maximum(1.0, np.where(t.short, t.condx, kappa0))
     rel = rel_factor * (kr * kr)
@@ -573,4 +576,4 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
         x[...] = np.where(np.abs(x) <= cut[..., None, :], 0.0, x)
     flat = Z.reshape(ns, na * 12, S)
     return {plain: (flat[k].T, ok if ok.ndim == 1 else ok[k], rel[k])
-            for k, (plain, _, _) in enumerate(sides)}
+            for k, (plain, _, _, _) in enumerate(sides)}

@@ -103,10 +103,10 @@ _LAYOUTS = {}
 class Weighting:
     """W_v and what the certificate derives from it (shared by an allocator's fault states)."""
 
-    __slots__ = ('W_v', 'Q', 'identity', 'Q_lists', 'absQ_lists', 'sides')
+    __slots__ = ('W_v', 'Q', 'identity', 'cond', 'Q_lists', 'absQ_lists', 'sides')
 
 
-def weighting(W_v):
+def weighting(W_v, cond=None):
     """Return the ``Weighting`` of W_v (Q = W_v^T W_v; inside Phi the certificate uses I)."""
     wt = Weighting()
     wt.W_v = np.asarray(W_v, dtype=float)
@@ -115,12 +115,14 @@ def weighting(W_v):
     wt.Q = np.array([[sum(Wl[k][r] * Wl[k][c] for k in range(3)) for c in range(3)]
                      for r in range(3)])
     wt.identity = bool(np.array_equal(wt.W_v, np.eye(3)))
+    wt.cond = 1.0 if wt.identity else (
+        float(np.linalg.cond(wt.W_v)) if cond is None else float(cond))
     eye = IDENTITY
     Ql = wt.Q.tolist()
     wt.Q_lists = {True: eye, False: Ql}
     wt.absQ_lists = {True: eye, False: [[abs(x) for x in r] for r in Ql]}
     # closed_form.batch_sets' sides: inside Phi (W_v = I), and outside with W_v unless I.
-    wt.sides = tuple((plain, wt.Q_lists[plain], wt.absQ_lists[plain])
+    wt.sides = tuple((plain, wt.Q_lists[plain], wt.absQ_lists[plain], 1.0 if plain else wt.cond)
                      for plain in ((True,) if wt.identity else (True, False)))
     return wt
 
@@ -212,7 +214,7 @@ class FaultState:
     LOCAL_STEPS = 6
 
     def __init__(self, B, fault_bounds, u_min, u_max, W_v, epsilon, compiled=True,
-                 layout=None):
+                 layout=None, wv_cond=None):
         B = np.asarray(B, dtype=float)
         s_all = fault_bounds.tolist() if hasattr(fault_bounds, 'tolist') else \
             [float(x) for x in fault_bounds]
@@ -230,9 +232,9 @@ class FaultState:
         self.hi = tuple(x * u_max[i] for x, i in zip(sa, al))
         self._w = [1.0 + 2.0 * (1.0 / x - 1.0) for x in sa]             # eq. 22-23
         self._cols = aset.cols
-        w_shared = weighting(W_v) if not isinstance(W_v, Weighting) else W_v
+        w_shared = weighting(W_v, wv_cond) if not isinstance(W_v, Weighting) else W_v
         self.W_v, self.Q = w_shared.W_v, w_shared.Q
-        self._identity_W = w_shared.identity
+        self._identity_W, self._wv_cond = w_shared.identity, w_shared.cond
         self._Q, self._absQ = w_shared.Q_lists, w_shared.absQ_lists
         # Outside Phi, W_v's factor on the condition of each set short of R^3 (1 with I).
         self._wv_factor = [1.0] * (1 << self.n) if self._identity_W else \
@@ -374,7 +376,11 @@ class FaultState:
             return None
         kappa = cond_bound(self.layout, mask, self._w_of) if nfree else 1.0
         if nfree < 3 and not inside:
-            kappa *= self._wv_factor[mask]
+            # Routed by the bound cond W_v * cond B_F, not the set's own factor (_rel): the
+            # closed form's allowance grows as kappa^2, the SVD batch's as kappa, and a set
+            # the bound leaves to the batch may have a wrong-sign gradient between the two
+            # (test_a_short_set_..._keeps_a_sign_test).
+            kappa *= self._wv_cond
         return (mask, nfree) if kappa <= PY_COND_MAX else None
 
     def _build_fp(self):
