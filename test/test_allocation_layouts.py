@@ -391,6 +391,51 @@ def test_step_in_is_step_but_refuses_a_clipped_u(n):
     assert clipped and certified > clipped
 
 
+@pytest.mark.parametrize('n', [4, 6])
+def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
+    """step_out: step's proposal or u, or None for a sign within its allowance.
+
+    None where step certifies a pattern that kept a saturated thruster whose gradient g lay
+    within its allowance e (worked out in rationals). The allowance is widened so that such
+    certificates occur (inside Phi, where n > 3 leaves the stage-2 multipliers to decide);
+    compiled and plain agree.
+    """
+    from fractions import Fraction
+    rng = np.random.default_rng(71 + n)
+    B, u_min = layout(n, rng)
+    st = HybridAllocator(B=B, u_min=u_min)._state
+    fn = codegen.compiled('step_out', n)
+    assert fn.source.startswith('# saturation-pattern step')
+    ext = np.abs(st.B_alive).sum(axis=1)
+    row = codegen.ROW
+    unresolved = certified = 0
+    for tau in rng.uniform(-1.5, 1.5, (40, 3)) * ext:
+        t = tuple(tau.tolist())
+        tn = max(abs(x) for x in t)
+        for key in st._keys:
+            c = list(st.coefficients(key))
+            for i in range(n):
+                c[i * row + 5] += 0.05
+            c = tuple(c)
+            full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
+            assert got == codegen.step_out_plain(*t, tn, key, c), key
+            if full.__class__ is not list:
+                assert got == full
+                continue
+            certified += 1
+            tq = [Fraction(x) for x in t]
+            amb = False
+            for i, k in enumerate(key):
+                if k:
+                    r = c[i * row:i * row + row]
+                    g = sum(Fraction(a) * b for a, b in zip(r[0:3], tq)) + Fraction(r[3])
+                    e = Fraction(r[4]) * Fraction(tn) + Fraction(r[5])
+                    amb |= -e <= g <= e
+            unresolved += amb
+            assert got == (None if amb else full), key
+    assert unresolved and certified > unresolved
+
+
 def test_plain_and_compiled_allocators_agree():
     rng = np.random.default_rng(61)
     B, u_min = layout(5, rng)
@@ -863,6 +908,113 @@ def test_a_short_set_moved_to_the_closed_form_by_its_own_w_v_factor_keeps_a_sign
     ref = exact_box(np.array(tau), np.array(B), np.array(u_min), np.array(u_max),
                     W_v=np.array(W_v))
     np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-6)
+
+
+DEFECT_B = [[25.23219557708897, -26.6048701553039, -67.73660126458049, 53.126417569380976],
+            [-11.560529353313996, -78.27365499683226, -93.76336265456416, 27.076783428508325],
+            [13.604130397005417, -42.933467283581024, -3.3912014488447175, -41.76281849340913]]
+DEFECT_W_V = [[0.19744533809487358, 0.5510066554068657, -0.3091812357793945],
+              [0.5510066554068657, 3.626685783563119, -2.7079331095012087],
+              [-0.3091812357793945, -2.7079331095012087, 5.766460956860958]]
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+@pytest.mark.parametrize('settle', [True, False])
+def test_a_sign_the_rows_leave_unresolved_outside_is_settled_from_the_residual(compiled, settle,
+                                                                               monkeypatch):
+    """The review's case with its rows' old, loose allowance: _settle still finds the optimum.
+
+    W_v's factor on every short set's condition forced to the bound cond W_v (the allowance
+    that let the wrong pattern pass, 2.5e-9 against its gradient 5.2e-10): step_out leaves
+    that sign unresolved, and _settle's gradient from the residual (round-off ~1e-13) frees
+    the thruster. With _settle taking the rows' word (``settle`` False) the warm call is
+    3e-3 off: this is what the test tells apart.
+    """
+    from hybrid_allocator_ros.allocation import closed_form
+
+    def bound(layout, Q):
+        return [float(np.sqrt(np.linalg.cond(np.array(Q))))] * (1 << layout.n)
+    monkeypatch.setattr(closed_form, 'wv_factors', bound)
+    monkeypatch.setattr(solver, 'wv_factors', bound)
+    s = np.array([0.0, 1.0, 1.0, 1.0])
+    alloc = HybridAllocator(B=DEFECT_B, W_v=DEFECT_W_V, fault_bounds=s, compiled=compiled)
+    st = alloc._state
+    if not settle:
+        st._settle = lambda t0, t1, t2, tn, key, c: st._step_fn(t0, t1, t2, tn, key, c)
+    alloc.allocate([129.44969783265216, 146.8294739863334, -23.785556165302424])
+    tau = [131.1020008686869, 151.29889857493305, -21.512411445262163]
+    ref = exact_box(np.array(tau), np.array(DEFECT_B), -s, s, s, np.array(DEFECT_W_V))
+    err = np.abs(alloc.allocate(tau).u - ref).max()
+    assert (err < 1e-9) if settle else (err > 1e-3)
+
+
+def _exact_gradients(st, key, t):
+    """Signed stage-1 gradients k_i b_i^T Q (B u - tau) of ``key``'s saturated thrusters.
+
+    Rational arithmetic (fractions) on the state's own normalised columns, W_v and bounds:
+    the least squares of its one or two free columns in Q = W_v^T W_v by the normal
+    equations, solved exactly.
+    """
+    from fractions import Fraction as Fr
+    cols = [[Fr(x) for x in col] for col in st._cols]
+    W = [[Fr(x) for x in row] for row in st._W_rows]
+    Q = [[sum(W[k][r] * W[k][c] for k in range(3)) for c in range(3)] for r in range(3)]
+
+    def qd(x, y):
+        return sum(x[r] * Q[r][c] * y[c] for r in range(3) for c in range(3))
+    fixed = [(i, Fr(st.hi[i] if k > 0 else st.lo[i])) for i, k in enumerate(key) if k]
+    free = [j for j, k in enumerate(key) if k == 0]
+    c = [Fr(t[r]) - sum(cols[i][r] * v for i, v in fixed) for r in range(3)]
+    G = [[qd(cols[a], cols[b]) for b in free] for a in free]
+    h = [qd(cols[a], c) for a in free]
+    if len(free) == 2:
+        det = G[0][0] * G[1][1] - G[0][1] * G[1][0]
+        x = [(h[0] * G[1][1] - h[1] * G[0][1]) / det, (G[0][0] * h[1] - G[1][0] * h[0]) / det]
+    else:
+        x = [h[0] / G[0][0]] if free else []
+    res = [sum(cols[j][r] * xj for j, xj in zip(free, x)) - c[r] for r in range(3)]
+    return {i: (1 if key[i] > 0 else -1) * qd(cols[i], res) for i, _ in fixed}
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_wrong_signs_agree_with_rational_arithmetic(seed):
+    """_wrong_signs against exact gradients, on patterns of one and two free thrusters.
+
+    Random layouts and W_v of condition up to ~1e3, tau on and near dPhi (where gradients
+    are of the residual's size) and outside: every gradient whose exact value exceeds 1e-11
+    of the terms' scale is judged by its sign, exactly.
+    """
+    from hybrid_allocator_ros.allocation.allocator import WV_COND_MAX
+    rng = np.random.default_rng(1960 + seed)
+    checked = 0
+    while checked < 300:
+        n = int(rng.integers(3, 7))
+        B, u_min = layout(n, rng)
+        A = rng.normal(size=(3, 3))
+        W_v = A @ A.T + 10.0 ** -rng.uniform(0, 3) * np.eye(3)
+        try:
+            alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+        except ValueError:
+            continue
+        assert np.linalg.cond(alloc._Wn) <= WV_COND_MAX
+        st = alloc._state
+        lo, hi = np.array(st.lo), np.array(st.hi)
+        Bn = np.array(st.B_rows)
+        for _ in range(10):
+            key = tuple(int(k) for k in rng.choice([-1, 0, 1], n))
+            if sum(k == 0 for k in key) > 2:
+                continue
+            # tau from a point of Phi moved a little or far (relative) along a random direction.
+            u = rng.uniform(lo, hi)
+            t = Bn @ u + 10.0 ** -rng.uniform(0, 12) * rng.normal(size=3) * np.abs(Bn).sum(axis=1)
+            t = tuple(t.tolist())
+            exact = _exact_gradients(st, key, t)
+            wrong = set(st._wrong_signs(key, *t))
+            scale = 1e-11 * (1 + max(abs(x) for x in t))
+            for i, g in exact.items():
+                if abs(g) > scale:
+                    assert (i in wrong) == (g > 0), (key, t, i, float(g))
+                    checked += 1
 
 
 @pytest.mark.parametrize('seed', range(6))

@@ -94,28 +94,31 @@ def _names(prefix, count):
     return [f'{prefix}{k}' for k in range(count)]
 
 
-def step_source(n, unclipped=False):
+def step_source(n, unclipped=False, resolved=False):
     """Source of step(t0, t1, t2, tn, key, c): certificate and active-set update of a pattern.
 
     Returns the pattern's u (a list) when its KKT certificate holds, else the next pattern (a
     tuple): a free thruster past a bound saturates there, a saturated thruster whose stage-1
     gradient (or, tied, stage-2 multiplier) has the wrong sign is freed. Same rule as
     ``step_plain``. With ``unclipped`` (``step_in``, see ``step_in_plain``) a certified
-    pattern whose u had a free thruster clipped to a bound returns None instead of u.
+    pattern whose u had a free thruster clipped to a bound returns None instead of u; with
+    ``resolved`` (``step_out``, see ``step_out_plain``) one that kept a saturated thruster
+    whose stage-1 gradient lay within its round-off allowance (its sign unresolved).
 
     Arranged for the common call, a free thruster inside its bounds: its round-off allowance
     e >= 0 is computed only past a bound (within them no bound is exceeded by more than e),
     the next pattern is the key with the thrusters that change overwritten (k_i), and
     ``c[ROW * i + j]`` is read where used, not unpacked (most of a row goes unread).
     """
-    name = 'step_in' if unclipped else 'step'
-    what = ', None if u clips a free thruster' if unclipped else ''
+    name = 'step_in' if unclipped else 'step_out' if resolved else 'step'
+    what = ', None if u clips a free thruster' if unclipped else \
+        ', None if a gradient sign is unresolved' if resolved else ''
     lines = [f'# saturation-pattern step, {n} alive thrusters: certificate{what}, else next '
              f'pattern; coefficient j of thruster i is c[{ROW} i + j]',
              f'def {name}(t0, t1, t2, tn, key, c):',
              f'    {", ".join(_names("k", n))}, = key',
              '    ch = 0']
-    if unclipped:
+    if unclipped or resolved:
         lines.append('    cl = 0')
     clip = ['            cl = 1'] if unclipped else []
     for i in range(n):
@@ -144,10 +147,10 @@ def step_source(n, unclipped=False):
             f'{a[6]} * t0 + {a[7]} * t1 + {a[8]} * t2 + {a[9]} > {a[10]} * tn + {a[11]}:',
             f'            k{i} = 0',
             '            ch = 1',
-        ]
+        ] + (['        elif g >= -e:', '            cl = 1'] if resolved else [])
     # The common call certifies: no proposal tuple is built.
     lines += ['    if ch:', f'        return ({", ".join(_names("k", n))},)']
-    if unclipped:
+    if unclipped or resolved:
         lines += ['    if cl:', '        return None']
     lines.append(f'    return [{", ".join(_names("v", n))}]')
     return '\n'.join(lines) + '\n'
@@ -156,6 +159,11 @@ def step_source(n, unclipped=False):
 def step_in_source(n):
     """Source of step_in: ``step`` that returns None for a certified u it had to clip."""
     return step_source(n, unclipped=True)
+
+
+def step_out_source(n):
+    """Source of step_out: ``step`` that returns None for a certificate with a sign unresolved."""
+    return step_source(n, resolved=True)
 
 
 def rows_source(n):
@@ -264,8 +272,8 @@ def gauge_source(nf):
     return '\n'.join(lines) + '\n'
 
 
-SOURCES = {'step': step_source, 'step_in': step_in_source, 'pseudoinverse': pseudoinverse_source,
-           'gauge': gauge_source, 'rows': rows_source}
+SOURCES = {'step': step_source, 'step_in': step_in_source, 'step_out': step_out_source,
+           'pseudoinverse': pseudoinverse_source, 'gauge': gauge_source, 'rows': rows_source}
 # setpoints_source has its own entry point (setpoints): its constants are per output stage.
 
 
@@ -321,6 +329,22 @@ def step_in_plain(t0, t1, t2, tn, key, c):
     return None if (free & ((x > C[:, 13]) | (x < C[:, 12]))).any() else out
 
 
+def step_out_plain(t0, t1, t2, tn, key, c):
+    """Plain form of the generated ``step_out``: ``step_plain``, or None for a sign unresolved.
+
+    None when the pattern certifies but kept a saturated thruster whose stage-1 gradient g
+    lay within its round-off allowance, -e <= g <= e (the stage-2 multiplier decided).
+    """
+    out = step_plain(t0, t1, t2, tn, key, c)
+    if out.__class__ is not list:
+        return out
+    C = np.asarray(c, dtype=float).reshape(len(key), ROW)
+    g = C[:, 0] * t0 + C[:, 1] * t1 + C[:, 2] * t2 + C[:, 3]
+    e = C[:, 4] * tn + C[:, 5]
+    fixed = np.array(key) != 0
+    return None if (fixed & (g >= -e)).any() else out
+
+
 def pseudoinverse_plain(t0, t1, t2, tn, c):
     """Plain form of the generated ``pseudoinverse``: u = P tau clipped, bound test, pattern."""
     c = np.asarray(c, dtype=float).reshape(-1, 6)
@@ -365,5 +389,6 @@ def setpoints_plain(u, directions, fwd, rev, inv_p, fs, signs):
     return out
 
 
-PLAIN = {'step': step_plain, 'step_in': step_in_plain, 'pseudoinverse': pseudoinverse_plain,
+PLAIN = {'step': step_plain, 'step_in': step_in_plain, 'step_out': step_out_plain,
+         'pseudoinverse': pseudoinverse_plain,
          'gauge': gauge_plain}

@@ -321,6 +321,10 @@ class FaultState:
             codegen.pseudoinverse_plain
         self._step_fn = codegen.compiled('step', na) if compiled else codegen.step_plain
         self._step_in_fn = codegen.compiled('step_in', na) if compiled else codegen.step_in_plain
+        # Outside Phi (the W_v rows): a sign left unresolved by the rows is settled (_settle).
+        self._step_out_fn = codegen.compiled('step_out', na) if compiled else \
+            codegen.step_out_plain
+        self._W_rows = IDENTITY if self._identity_W else self.W_v.tolist()
         # Outside range(B) means outside Phi: orthonormal normals of range(B) when B lost rank.
         if self.rank < 3:
             U_svd = np.linalg.svd(np.array(self.B_rows))[0]
@@ -721,6 +725,80 @@ class FaultState:
                 return out
         return None
 
+    def _step_out(self, t0, t1, t2, tn, key, c):
+        """step_out with a sign left unresolved settled (``_settle``): u (a list) or an update."""
+        out = self._step_out_fn(t0, t1, t2, tn, key, c)
+        return self._settle(t0, t1, t2, tn, key, c) if out is None else out
+
+    def _settle(self, t0, t1, t2, tn, key, c):
+        """Settle an outside certificate whose stage-1 sign test the rows left unresolved.
+
+        step_out's None: a saturated thruster was kept with its gradient g within the rows'
+        round-off allowance (REL kappa^2 of the terms, for the closed form), the stage-2
+        multiplier deciding. Near dPhi every gradient is of the residual's size, and with an
+        ill-conditioned W_v or B a pattern whose gradient has the wrong sign can pass there,
+        far from the optimum in u (test_just_beyond_the_near_band_...,
+        test_a_short_set_moved_...). ``_wrong_signs`` recomputes the gradients accurately: a
+        wrong sign frees the thruster (the update, a tuple); else the certificate stands (u).
+        """
+        wrong = self._wrong_signs(key, t0, t1, t2)
+        if wrong:
+            return tuple(0 if i in wrong else k for i, k in enumerate(key))
+        return self._step_fn(t0, t1, t2, tn, key, c)
+
+    def _wrong_signs(self, key, t0, t1, t2):
+        """Return the saturated thrusters of ``key`` whose W_v stage-1 gradient has the wrong sign.
+
+        Not from the pattern's rows (a linear map whose coefficients carry REL kappa^2 of
+        their terms) but from the residual itself: c = tau - sum of the saturated columns at
+        their bounds (math.fsum), r = W_v c less its projection on W_v B_F by modified
+        Gram-Schmidt, twice; the gradient of thruster i is -(W_v b_i) . r, signed k_i. Its
+        round-off is ~ eps kappa |W_v b_i| |W_v| |c| (kappa = cond W_v B_F: the SVD batch's
+        order), so a sign counts beyond REL kappa times that. A free set that spans R^3
+        leaves no residual: none.
+        """
+        al = self.alive
+        free = [j for j, k in enumerate(key) if k == 0]
+        if len(free) >= 3:
+            return ()
+        cols, W, lo, hi = self._cols, self._W_rows, self.lo, self.hi
+        fixed = [(i, hi[i] if k > 0 else lo[i]) for i, k in enumerate(key) if k]
+        tau = (t0, t1, t2)
+        c = [math.fsum([tau[r]] + [-cols[i][r] * v for i, v in fixed]) for r in range(3)]
+        mag = math.sqrt(sum((abs(tau[r]) + sum(abs(cols[i][r] * v) for i, v in fixed)) ** 2
+                            for r in range(3)))
+        Wc = [math.fsum([W[r][k] * c[k] for k in range(3)]) for r in range(3)]
+        A = [[math.fsum([W[r][k] * col[k] for k in range(3)]) for r in range(3)]
+             for col in cols]
+        basis = []
+        for j in free:
+            v = A[j]
+            for _ in range(2):
+                for q in basis:
+                    d = q[0] * v[0] + q[1] * v[1] + q[2] * v[2]
+                    v = [v[0] - d * q[0], v[1] - d * q[1], v[2] - d * q[2]]
+            nv = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+            na = math.sqrt(sum(x * x for x in A[j]))
+            if nv > RANK_CUT * na:
+                basis.append([v[0] / nv, v[1] / nv, v[2] / nv])
+        r = Wc
+        for _ in range(2):
+            for q in basis:
+                d = q[0] * r[0] + q[1] * r[1] + q[2] * r[2]
+                r = [r[0] - d * q[0], r[1] - d * q[1], r[2] - d * q[2]]
+        mask = sum(1 << al[j] for j in free)
+        kappa = max(1.0, self.layout.cond[mask] * self._wv_factor[mask]) if free else 1.0
+        wn = math.sqrt(sum(x * x for row in W for x in row))
+        wrong = []
+        for i, k in enumerate(key):
+            if k:
+                a = A[i]
+                g = -k * math.fsum([a[0] * r[0], a[1] * r[1], a[2] * r[2]])
+                if g > REL * kappa * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * \
+                        wn * mag:
+                    wrong.append(i)
+        return wrong
+
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
         return self._step_fn(t0, t1, t2, tn, key, self.coefficients(key, inside))
@@ -781,7 +859,7 @@ class FaultState:
         # ~TOL_NEAR: certify with W_v = I, which a weakly weighted direction cannot fool.
         inner = inside is True or near
         patterns = self._patterns_in if inner else self._patterns_out
-        step = self._step_fn
+        step = self._step_fn if inner else self._step_out
         # The first seed's first step on its own: it certifies in most calls, and then none of
         # the chain bookkeeping below is needed.
         first = warm[1] if warm is not None else (self.facet_keys[f] if inside is False
@@ -869,9 +947,14 @@ class FaultState:
             if not g > 1.0 + TOL_NEAR:
                 return self._search(t0, t1, t2, tn, visited, None, True, g, f, lead)
             if self._identity_W:
-                # The outside rows are these: what certified or failed here holds there.
+                # The outside rows are these: what certified or failed here holds there, but
+                # a sign the rows left unresolved is settled as outside Phi (_settle).
                 if nxt.__class__ is list:
-                    return nxt, cand, False, c, f
+                    nxt = self._step_out(t0, t1, t2, tn, cand, c)
+                    if nxt.__class__ is list:
+                        return nxt, cand, False, c, f
+                    visited[cand] = nxt
+                    lead = (nxt,)
                 return self._search(t0, t1, t2, tn, visited, None, False, None, f, lead)
             # A candidate certified inside (whose free set does not span, or with a free
             # thruster clipped: step_in's None, no pattern): tau left Phi through it, mostly
@@ -891,9 +974,11 @@ class FaultState:
                     return self._entering(t0, t1, t2, tn, key, f, g, fg)
                 f = fg
         patterns = self._patterns_out
-        step = self._step_fn
+        step = self._step_out_fn
         c = warm[4] or patterns.get(key) or self.coefficients(key, False)
         out = step(t0, t1, t2, tn, key, c)
+        if out is None:
+            out = self._settle(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             return out, key, False, c, f
         if self._jumped(t0, t1, t2, warm):
@@ -916,6 +1001,8 @@ class FaultState:
                                 _successors(key, out, c, t0, t1, t2), False, None, f)
         c = patterns.get(out) or self.coefficients(out, False)
         nxt = step(t0, t1, t2, tn, out, c)
+        if nxt is None:
+            nxt = self._settle(t0, t1, t2, tn, out, c)
         if nxt.__class__ is list:
             return nxt, out, False, c, f
         return self._search(t0, t1, t2, tn, {key: out, out: nxt}, None, False, None, f)
@@ -1008,8 +1095,9 @@ class FaultState:
                        for key, out in visited.items()]
         else:
             pending = []
-        # Inside step_in (a clipped u: None, no proposal); its proposals are step's.
-        step = self._step_in_fn if inner else self._step_fn
+        # Inside step_in (a clipped u: None, no proposal); outside _step_out (step's, a sign
+        # unresolved by the rows settled).
+        step = self._step_in_fn if inner else self._step_out
         budget = self.LOCAL_STEPS
         clipped = set()                 # step_in's None: no proposal, not tried twice
         # A candidate whose rows are not built (prepare() builds those within two thrusters
@@ -1073,7 +1161,7 @@ class FaultState:
         seed = self.facet_keys[f] if inside is False else ukey
         patterns = self._patterns_in if inner else self._patterns_out
         coefficients = self.coefficients
-        step = self._step_fn
+        step = self._step_fn if inner else self._step_out
         # visited: pattern -> the update it proposed (the first seed's first step, or
         # warm_step's search). A chain that reaches a pattern another chain stopped at follows
         # that chain's proposals for free (so a chain cut short by PDAS_STEPS is continued),
@@ -1141,7 +1229,7 @@ class FaultState:
         while key not in cycle and key in visited:
             cycle.append(key)
             key = visited[key]
-        step = self._step_fn
+        step = self._step_fn if inner else self._step_out
         for key in cycle:
             nxt = visited[key]
             for j, (a, b) in enumerate(zip(key, nxt)):
