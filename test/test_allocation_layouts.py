@@ -859,10 +859,10 @@ def test_just_beyond_the_near_band_an_ill_conditioned_W_v_certifies_one_pattern_
 
     The previous call was in the near band (9.9e-10 outside: the W_v = I rows decide); this
     one is just beyond it, where the W_v rows decide. The warm pattern's stage-1 gradient has
-    the wrong sign, 5.2e-10 (exact: rational arithmetic), but its round-off allowance was
-    2.5e-9 when W_v's factor on the free set's condition was bounded by cond W_v = 68: the
-    warm call certified it, 3e-3 away in u (a setpoint step later in that run). The set's
-    own cond(W_v B_F) is 2.6 (``wv_factors``), an allowance of ~2e-12: only the optimum passes.
+    the wrong sign, 5.2e-10 (exact: rational arithmetic), within its rows' round-off
+    allowance, 2.5e-9: the warm call certified it, 3e-3 away in u (a setpoint step later in
+    that run). Now that sign is left unresolved by the rows and settled from the residual
+    (``FaultState._settle``; see the test after the next).
     """
     B = [[25.23219557708897, -26.6048701553039, -67.73660126458049, 53.126417569380976],
          [-11.560529353313996, -78.27365499683226, -93.76336265456416, 27.076783428508325],
@@ -885,10 +885,10 @@ def test_a_short_set_moved_to_the_closed_form_by_its_own_w_v_factor_keeps_a_sign
     One cold call. The pattern with the free set {1, 2} has a stage-1 gradient of the wrong
     sign on thruster 3 (exact: rational arithmetic); it is 6.9e-5 from tau in J1 where the
     optimum is 1.4e-8. The bound cond W_v * cond B_F leaves the set to the SVD batch
-    (REL * kappa: allowance 3e-11, the sign seen). Routed by its own factor (3.9), as for a
-    while, the closed form served it, whose REL * kappa^2 allowance (1e-9) let the wrong sign
-    pass: u 0.12 off (7.5e-2 of the bounds' span; setpoints 3 to 12 steps). So the bound
-    routes a set, and its own factor sizes the closed form's allowance.
+    (REL * kappa: allowance 3e-11, the sign seen). Routed by the set's own cond(W_v B_F)
+    (3.9 cond B_F), as for one commit, the closed form served it, whose REL * kappa^2
+    allowance (1e-9) let the wrong sign pass: u 0.12 off (7.5e-2 of the bounds' span;
+    setpoints 3 to 12 steps).
     """
     B = [[59.94685624093166, 52.7139365947767, 20.400877040170922, -143.1102059464776,
           -9.670441936515193, -9.783719832382518],
@@ -920,22 +920,14 @@ DEFECT_W_V = [[0.19744533809487358, 0.5510066554068657, -0.3091812357793945],
 
 @pytest.mark.parametrize('compiled', [True, False])
 @pytest.mark.parametrize('settle', [True, False])
-def test_a_sign_the_rows_leave_unresolved_outside_is_settled_from_the_residual(compiled, settle,
-                                                                               monkeypatch):
-    """The review's case with its rows' old, loose allowance: _settle still finds the optimum.
+def test_a_sign_the_rows_leave_unresolved_outside_is_settled_from_the_residual(compiled, settle):
+    """The review's case: the wrong pattern's sign is within its rows' allowance, _settle frees it.
 
-    W_v's factor on every short set's condition forced to the bound cond W_v (the allowance
-    that let the wrong pattern pass, 2.5e-9 against its gradient 5.2e-10): step_out leaves
-    that sign unresolved, and _settle's gradient from the residual (round-off ~1e-13) frees
+    Its gradient, 5.2e-10, lies within its rows' round-off allowance, 2.5e-9: step_out leaves
+    the sign unresolved, and _settle's gradient from the residual (round-off ~1e-12) frees
     the thruster. With _settle taking the rows' word (``settle`` False) the warm call is
     3e-3 off: this is what the test tells apart.
     """
-    from hybrid_allocator_ros.allocation import closed_form
-
-    def bound(layout, Q):
-        return [float(np.sqrt(np.linalg.cond(np.array(Q))))] * (1 << layout.n)
-    monkeypatch.setattr(closed_form, 'wv_factors', bound)
-    monkeypatch.setattr(solver, 'wv_factors', bound)
     s = np.array([0.0, 1.0, 1.0, 1.0])
     alloc = HybridAllocator(B=DEFECT_B, W_v=DEFECT_W_V, fault_bounds=s, compiled=compiled)
     st = alloc._state
@@ -981,12 +973,12 @@ def test_wrong_signs_agree_with_rational_arithmetic(seed):
     """_wrong_signs against exact gradients, on patterns of one and two free thrusters.
 
     Random layouts and W_v of condition up to ~1e3, tau on and near dPhi (where gradients
-    are of the residual's size) and outside: every gradient whose exact value exceeds 1e-11
-    of the terms' scale is judged by its sign, exactly.
+    are of the residual's size, down to 1e-15 of tau) and outside: every gradient is judged
+    by its exact sign (the floats' where they resolve it, else the rationals').
     """
     from hybrid_allocator_ros.allocation.allocator import WV_COND_MAX
     rng = np.random.default_rng(1960 + seed)
-    checked = 0
+    checked = exact_calls = 0
     while checked < 300:
         n = int(rng.integers(3, 7))
         B, u_min = layout(n, rng)
@@ -998,52 +990,31 @@ def test_wrong_signs_agree_with_rational_arithmetic(seed):
             continue
         assert np.linalg.cond(alloc._Wn) <= WV_COND_MAX
         st = alloc._state
+        own = st._exact_gradients
+
+        def counted(*args, own=own):
+            nonlocal exact_calls
+            exact_calls += 1
+            return own(*args)
+        st._exact_gradients = counted
         lo, hi = np.array(st.lo), np.array(st.hi)
         Bn = np.array(st.B_rows)
         for _ in range(10):
             key = tuple(int(k) for k in rng.choice([-1, 0, 1], n))
             if sum(k == 0 for k in key) > 2:
                 continue
-            # tau from a point of Phi moved a little or far (relative) along a random direction.
-            u = rng.uniform(lo, hi)
-            t = Bn @ u + 10.0 ** -rng.uniform(0, 12) * rng.normal(size=3) * np.abs(Bn).sum(axis=1)
-            t = tuple(t.tolist())
+            # tau from a point of key's face of the box (its saturated thrusters at their
+            # bounds) moved a little or far along a random direction: gradients of that size.
+            k = np.array(key)
+            u = np.where(k > 0, hi, np.where(k < 0, lo, rng.uniform(lo, hi)))
+            d = 10.0 ** -rng.uniform(0, 15) * rng.normal(size=3) * np.abs(Bn).sum(axis=1)
+            t = tuple((Bn @ u + d).tolist())
             exact = _exact_gradients(st, key, t)
             wrong = set(st._wrong_signs(key, *t))
-            scale = 1e-11 * (1 + max(abs(x) for x in t))
             for i, g in exact.items():
-                if abs(g) > scale:
-                    assert (i in wrong) == (g > 0), (key, t, i, float(g))
-                    checked += 1
-
-
-@pytest.mark.parametrize('seed', range(6))
-def test_w_v_factor_on_a_short_set_s_condition_is_its_own(seed):
-    """wv_factors against NumPy's SVD: cond(W_v B_F) / cond(B_F), at least 1, per set of two.
-
-    The allocator's normalised B and W_v; sets of one column and of three or more have
-    factor 1. The factor never exceeds cond W_v (the bound used before), and on random
-    layouts it is mostly far below it.
-    """
-    rng = np.random.default_rng(1700 + seed)
-    n = 3 + seed % 4
-    B, _ = layout(n, rng)
-    A = rng.normal(size=(3, 3))
-    alloc = HybridAllocator(B=B, W_v=A @ A.T + 0.01 * np.eye(3))
-    lay, Wn = alloc._layout, alloc._Wn
-    got = alloc._state._wv_factor
-    Bn = np.array(lay.cols).T
-    below = 0
-    for m, members in enumerate(lay.members):
-        if len(members) == 2:
-            cols = list(members)
-            want = max(1.0, np.linalg.cond(Wn @ Bn[:, cols]) / np.linalg.cond(Bn[:, cols]))
-            assert got[m] == pytest.approx(want, rel=1e-9), members
-            assert got[m] <= np.linalg.cond(Wn) * (1 + 1e-9)
-            below += got[m] < 0.5 * np.linalg.cond(Wn)
-        else:
-            assert got[m] == 1.0
-    assert below > 0
+                assert (i in wrong) == (g > 0), (key, t, i, float(g))
+                checked += 1
+    assert 0 < exact_calls < checked / 3
 
 
 def test_a_jump_of_tau_skips_the_search_around_the_warm_pattern():

@@ -60,8 +60,6 @@ class Layout:
         self.set_tables = {}
         #: solver._facets and solver._alive_set per alive set.
         self.facets = {}
-        #: wv_factors (for the allocator's one W_v).
-        self.wv_factors = None
         self.alive_sets = {}
         # Facet normals in Python floats (no BLAS): the gauge, and so the scaling mode's
         # alpha, round alike on every CPU.
@@ -296,36 +294,6 @@ def _matmul(A, B):
             for r in range(3)]
 
 
-def wv_factors(layout, Q):
-    """Return per column set (mask) the factor W_v puts on the condition of a set short of R^3.
-
-    Outside Phi such a set's rows are least squares in Q = W_v^T W_v (``ls_set_maps``: the
-    normal matrix B_F^T Q B_F, of condition cond(W_v B_F)^2) and a multiplier through
-    B_F^T B_F (cond(B_F)^2), so its condition is max(cond B_F, cond W_v B_F) = cond B_F times
-    this factor (>= 1). The bound cond W_v * cond B_F can be far larger: a certificate with a
-    round-off allowance that loose lets a stage-1 gradient of the wrong sign pass near dPhi.
-    Sets of one column have factor 1; of two, the 2 x 2 normal matrix's eigenvalues in Python
-    floats (an infinite factor for a singular one: the SVD batch's); sets of three or more take
-    their W_v-free condition (a spanning set has zero residual). Cached per layout, which
-    serves one W_v (as ``ls_set_maps``).
-    """
-    out = layout.wv_factors
-    if out is None:
-        out = layout.wv_factors = [1.0] * (1 << layout.n)
-        cols = layout.cols
-        for m, members in enumerate(layout.members):
-            if len(members) != 2 or layout.rank[m] != 2:
-                continue
-            qi, qj = _matvec(Q, cols[members[0]]), _matvec(Q, cols[members[1]])
-            a, b, c = _dot(cols[members[0]], qi), _dot(cols[members[0]], qj), \
-                _dot(cols[members[1]], qj)
-            big = 0.5 * (a + c) + math.sqrt(0.25 * (a - c) * (a - c) + b * b)
-            small = (a * c - b * b) / big
-            cond = math.sqrt(big / small) if small > 0.0 else math.inf
-            out[m] = max(1.0, cond / layout.cond[m])
-    return out
-
-
 def cond_bound(layout, mask, w_of):
     """Upper bound on the condition number of the set ``mask`` with columns scaled by w^-1/2."""
     members = layout.members[mask]
@@ -402,7 +370,7 @@ class _Tables:
     before it.
     """
 
-    __slots__ = ('sides', 'na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx', 'kb',
+    __slots__ = ('sides', 'na', 'S', 'F', 'FT', 'short', 'rank_ok', 'cond1', 'condx', 'kx',
                  'extra', 'fills', 'BBF', 'X3', 'aBF', 'aBg', 'absQ', 'LS', 'slot', 'CD', 'KK',
                  'LS0')
 
@@ -428,12 +396,8 @@ def _tables(layout, alive, sides, masks):
     # cond_bound is 1 for the empty set: its weights' max and min taken as 1, its cond as 1.
     t.fills = np.array([np.where(empty, 1.0, 0.0), np.where(empty, 1.0, np.inf)])[:, :, None]
     t.cond1 = np.where(empty, 1.0, cond)
-    # W_v's factor on a short set's condition: its bound cond W_v for the routing (ok), its
-    # own (wv_factors) for the round-off; 1 inside Phi. (sides, 1) and (sides, S).
-    t.kb = np.array([side[3] for side in sides])[:, None]
-    t.extra = bool((t.kb != 1.0).any())
-    t.kx = np.array([np.ones(S) if side[0] else np.array(wv_factors(layout, side[1]))[gmask]
-                     for side in sides])
+    t.kx = np.array([side[3] for side in sides])[:, None]              # (sides, 1)
+    t.extra = bool((t.kx != 1.0).any())
     t.condx = cond * t.kx
     Bc = np.array([layout.cols[i] for i in alive])                    # (na, 3)
     aB = np.abs(Bc)
@@ -486,11 +450,10 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     """Return the maps of every free set of a fault state at once, as ``pattern_rows`` takes them.
 
     ``alive`` the alive thrusters (a tuple of columns of ``layout``), ``w`` their weights,
-    ``sides`` a tuple of (plain, Q, absQ, cond) (the same object for every state of
-    ``layout``: what is derived from it is cached): whether the stage-1 weighting is the
-    identity, the weighting and its magnitude (``IDENTITY`` inside Phi), and the bound cond
-    W_v on the factor W_v puts on a short set's condition, which routes the set (the set's
-    own factor, ``wv_factors``, sizes its round-off; both 1 inside Phi); ``masks`` the free
+    ``sides`` a tuple of (plain, Q, absQ, kappa_extra) (the same object for every
+    state of ``layout``: what is derived from it is cached): whether the stage-1 weighting is
+    the identity, the weighting and its magnitude (``IDENTITY`` inside Phi), and the factor
+    the conditioning of a set short of R^3 takes from W_v (1 inside Phi); ``masks`` the free
     sets (solver._layout), ``rel_factor`` REL.
 
     Returns {plain: (flat (S, 12 na), ok (S,), rel (S,))}: per set and thruster i,
@@ -508,7 +471,7 @@ def batch_sets(layout, alive, w, sides, masks, rel_factor):
     # cond_bound of every set: its own weights enter through sqrt(w_max / w_min).
     ws = np.where(t.F, wv, t.fills)                                   # (2, S, na)
     kappa0 = t.cond1 * np.sqrt(ws[0].max(axis=1) / ws[1].min(axis=1))
-    kappa = np.where(t.short, kappa0 * t.kb, kappa0) if t.extra else kappa0
+    kappa = np.where(t.short, kappa0 * t.kx, kappa0) if t.extra else kappa0
     ok = t.rank_ok & (kappa <= PY_COND_MAX)
     kr = np.maximum(1.0, np.where(t.short, t.condx, kappa0))
     rel = rel_factor * (kr * kr)

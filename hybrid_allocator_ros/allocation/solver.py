@@ -65,7 +65,7 @@ import numpy as np
 
 from . import codegen
 from .closed_form import (batch_sets, cond_bound, free_set_maps, IDENTITY, Layout,
-                          ls_set_maps, ls_state_maps, pattern_rows, PY_COND_MAX, wv_factors)
+                          ls_set_maps, ls_state_maps, pattern_rows, PY_COND_MAX)
 from .codegen import ROW
 from .geometry import DEAD_BOUND
 
@@ -236,9 +236,6 @@ class FaultState:
         self.W_v, self.Q = w_shared.W_v, w_shared.Q
         self._identity_W, self._wv_cond = w_shared.identity, w_shared.cond
         self._Q, self._absQ = w_shared.Q_lists, w_shared.absQ_lists
-        # Outside Phi, W_v's factor on the condition of each set short of R^3 (1 with I).
-        self._wv_factor = [1.0] * (1 << self.n) if self._identity_W else \
-            wv_factors(layout, self._Q[False])
         self.epsilon = float(epsilon)
         self.dead = na < self.n
         self.B_rows = aset.B_rows
@@ -353,14 +350,15 @@ class FaultState:
 
         Its own condition: with three or more free columns that of B_F W_F^-1/2 (bounded by
         ``cond_bound``: the set's weights only); short of R^3 the closed form and the gradient
-        do not depend on the weights (``ls_set_maps``), so that of B_F, times W_v's factor
-        outside Phi (``wv_factors``). A larger factor is no safer: it lets a wrong sign pass
-        as round-off (the bound cond W_v * cond B_F did, near dPhi).
+        do not depend on the weights (``ls_set_maps``), so that of B_F, times W_v's outside
+        Phi: its normal matrix B_F^T Q B_F is formed with Q = W_v^T W_v, whose entries carry
+        cond(W_v)^2 eps of its least eigenvalue. Near dPhi a sign within this allowance is
+        left unresolved and settled from the residual (``_settle``).
         """
         if nfree < 3:
             kappa = self.layout.cond[mask]
             if not inside:
-                kappa *= self._wv_factor[mask]
+                kappa *= self._wv_cond
         else:
             kappa = cond_bound(self.layout, mask, self._w_of)
         kappa = max(1.0, kappa)
@@ -380,10 +378,6 @@ class FaultState:
             return None
         kappa = cond_bound(self.layout, mask, self._w_of) if nfree else 1.0
         if nfree < 3 and not inside:
-            # Routed by the bound cond W_v * cond B_F, not the set's own factor (_rel): the
-            # closed form's allowance grows as kappa^2, the SVD batch's as kappa, and a set
-            # the bound leaves to the batch may have a wrong-sign gradient between the two
-            # (test_a_short_set_..._keeps_a_sign_test).
             kappa *= self._wv_cond
         return (mask, nfree) if kappa <= PY_COND_MAX else None
 
@@ -753,14 +747,14 @@ class FaultState:
         their terms) but from the residual itself: c = tau - sum of the saturated columns at
         their bounds (math.fsum), r = W_v c less its projection on W_v B_F by modified
         Gram-Schmidt, twice; the gradient of thruster i is -(W_v b_i) . r, signed k_i. Its
-        round-off is ~ eps kappa |W_v b_i| |W_v| |c| (kappa = cond W_v B_F: the SVD batch's
-        order), so a sign counts beyond REL kappa times that. A free set that spans R^3
-        leaves no residual: none.
+        round-off is ~ eps kappa |W_v b_i| |W_v| |c| (kappa = cond W_v * cond B_F, as the
+        rows'), so a sign counts beyond REL kappa times that; one within it is decided by
+        ``_exact_gradients``. A free set that spans R^3 leaves no residual: none.
         """
         al = self.alive
         free = [j for j, k in enumerate(key) if k == 0]
         if len(free) >= 3:
-            return ()
+            return []
         cols, W, lo, hi = self._cols, self._W_rows, self.lo, self.hi
         fixed = [(i, hi[i] if k > 0 else lo[i]) for i, k in enumerate(key) if k]
         tau = (t0, t1, t2)
@@ -778,8 +772,7 @@ class FaultState:
                     d = q[0] * v[0] + q[1] * v[1] + q[2] * v[2]
                     v = [v[0] - d * q[0], v[1] - d * q[1], v[2] - d * q[2]]
             nv = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-            na = math.sqrt(sum(x * x for x in A[j]))
-            if nv > RANK_CUT * na:
+            if nv > RANK_CUT * math.sqrt(sum(x * x for x in A[j])):
                 basis.append([v[0] / nv, v[1] / nv, v[2] / nv])
         r = Wc
         for _ in range(2):
@@ -787,17 +780,59 @@ class FaultState:
                 d = q[0] * r[0] + q[1] * r[1] + q[2] * r[2]
                 r = [r[0] - d * q[0], r[1] - d * q[1], r[2] - d * q[2]]
         mask = sum(1 << al[j] for j in free)
-        kappa = max(1.0, self.layout.cond[mask] * self._wv_factor[mask]) if free else 1.0
-        wn = math.sqrt(sum(x * x for row in W for x in row))
-        wrong = []
+        kappa = max(1.0, (self.layout.cond[mask] if free else 1.0) * self._wv_cond)
+        scale = REL * kappa * math.sqrt(sum(x * x for row in W for x in row)) * mag
+        wrong, unresolved = [], []
         for i, k in enumerate(key):
             if k:
                 a = A[i]
                 g = -k * math.fsum([a[0] * r[0], a[1] * r[1], a[2] * r[2]])
-                if g > REL * kappa * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * \
-                        wn * mag:
+                e = scale * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+                if g > e:
                     wrong.append(i)
+                elif g >= -e:
+                    unresolved.append(i)
+        if unresolved:
+            exact = self._exact_gradients(key, t0, t1, t2)
+            wrong += [i for i in unresolved if exact[i] > 0]
         return wrong
+
+    def _exact_gradients(self, key, t0, t1, t2):
+        """Return {i: k_i b_i^T Q (B u - tau)} of ``key``'s saturated thrusters, exactly.
+
+        Rational arithmetic (fractions) on the state's normalised columns, W_v and bounds as
+        floats hold them: the least squares of the free columns in Q = W_v^T W_v by the
+        normal equations (a column dependent on those before it dropped). Its sign is the
+        problem's own; it costs ~0.1-1 ms, so only a sign the floats leave within their
+        round-off comes here.
+        """
+        from fractions import Fraction
+        cols = [[Fraction(x) for x in col] for col in self._cols]
+        W = [[Fraction(x) for x in row] for row in self._W_rows]
+        Q = [[sum(W[k][r] * W[k][s] for k in range(3)) for s in range(3)] for r in range(3)]
+
+        def qdot(x, y):
+            return sum(x[r] * sum(Q[r][s] * y[s] for s in range(3)) for r in range(3))
+        fixed = [(i, Fraction(self.hi[i] if k > 0 else self.lo[i]))
+                 for i, k in enumerate(key) if k]
+        tau = (Fraction(t0), Fraction(t1), Fraction(t2))
+        c = [tau[r] - sum(cols[i][r] * v for i, v in fixed) for r in range(3)]
+        free = []
+        for j in (j for j, k in enumerate(key) if k == 0):
+            G = [[qdot(cols[a], cols[b]) for b in free + [j]] for a in free + [j]]
+            det = G[0][0] if len(G) == 1 else G[0][0] * G[1][1] - G[0][1] * G[1][0]
+            if det != 0 and len(free) < 2:
+                free.append(j)
+        G = [[qdot(cols[a], cols[b]) for b in free] for a in free]
+        h = [qdot(cols[a], c) for a in free]
+        if len(free) == 2:
+            det = G[0][0] * G[1][1] - G[0][1] * G[1][0]
+            x = [(h[0] * G[1][1] - h[1] * G[0][1]) / det,
+                 (G[0][0] * h[1] - G[1][0] * h[0]) / det]
+        else:
+            x = [h[0] / G[0][0]] if free else []
+        res = [sum(cols[j][r] * xj for j, xj in zip(free, x)) - c[r] for r in range(3)]
+        return {i: (1 if key[i] > 0 else -1) * qdot(cols[i], res) for i, _ in fixed}
 
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
