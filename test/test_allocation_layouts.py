@@ -395,9 +395,10 @@ def test_step_in_is_step_but_refuses_a_clipped_u(n):
 def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
     """step_out: step's proposal or u, or None for a sign within its allowance.
 
-    None where step certifies a pattern that kept a saturated thruster whose gradient g lay
-    within its allowance e (worked out in rationals). The allowance is widened so that such
-    certificates occur (inside Phi, where n > 3 leaves the stage-2 multipliers to decide);
+    None where a saturated thruster's gradient g lay within its allowance e and nothing else
+    failed beyond doubt (a free thruster past its bound by more than its allowance, a
+    gradient beyond it: worked out in rationals). The allowance is widened so that such
+    steps occur (inside Phi, where n > 3 leaves the stage-2 multipliers to decide);
     compiled and plain agree.
     """
     from fractions import Fraction
@@ -419,21 +420,21 @@ def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
             c = tuple(c)
             full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
             assert got == codegen.step_out_plain(*t, tn, key, c), key
-            if full.__class__ is not list:
-                assert got == full
-                continue
-            certified += 1
+            certified += full.__class__ is list
             tq = [Fraction(x) for x in t]
-            amb = False
+            amb = sure = False
             for i, k in enumerate(key):
+                r = c[i * row:i * row + row]
+                v = sum(Fraction(a) * b for a, b in zip(r[0:3], tq)) + Fraction(r[3])
+                e = Fraction(r[4]) * Fraction(tn) + Fraction(r[5])
                 if k:
-                    r = c[i * row:i * row + row]
-                    g = sum(Fraction(a) * b for a, b in zip(r[0:3], tq)) + Fraction(r[3])
-                    e = Fraction(r[4]) * Fraction(tn) + Fraction(r[5])
-                    amb |= -e <= g <= e
-            unresolved += amb
-            assert got == (None if amb else full), key
-    assert unresolved and certified > unresolved
+                    amb |= -e <= v <= e
+                    sure |= v > e
+                else:
+                    sure |= v > Fraction(r[13]) + e or v < Fraction(r[12]) - e
+            unresolved += amb and not sure
+            assert got == (None if amb and not sure else full), key
+    assert unresolved and certified
 
 
 def test_plain_and_compiled_allocators_agree():
@@ -969,8 +970,8 @@ def _exact_gradients(st, key, t):
 
 
 @pytest.mark.parametrize('seed', range(4))
-def test_wrong_signs_agree_with_rational_arithmetic(seed):
-    """_wrong_signs against exact gradients, on patterns of one and two free thrusters.
+def test_settled_signs_agree_with_rational_arithmetic(seed):
+    """FaultState._signs against exact gradients, on patterns of one and two free thrusters.
 
     Random layouts and W_v of condition up to ~1e3, tau on and near dPhi (where gradients
     are of the residual's size, down to 1e-15 of tau) and outside: every gradient is judged
@@ -1010,9 +1011,10 @@ def test_wrong_signs_agree_with_rational_arithmetic(seed):
             d = 10.0 ** -rng.uniform(0, 15) * rng.normal(size=3) * np.abs(Bn).sum(axis=1)
             t = tuple((Bn @ u + d).tolist())
             exact = _exact_gradients(st, key, t)
-            wrong = set(st._wrong_signs(key, *t))
+            signs = st._signs(key, *t)
+            assert set(signs) == set(exact)
             for i, g in exact.items():
-                assert (i in wrong) == (g > 0), (key, t, i, float(g))
+                assert signs[i] == (g > 0) - (g < 0), (key, t, i, float(g))
                 checked += 1
     assert 0 < exact_calls < checked / 3
 

@@ -102,8 +102,9 @@ def step_source(n, unclipped=False, resolved=False):
     gradient (or, tied, stage-2 multiplier) has the wrong sign is freed. Same rule as
     ``step_plain``. With ``unclipped`` (``step_in``, see ``step_in_plain``) a certified
     pattern whose u had a free thruster clipped to a bound returns None instead of u; with
-    ``resolved`` (``step_out``, see ``step_out_plain``) one that kept a saturated thruster
-    whose stage-1 gradient lay within its round-off allowance (its sign unresolved).
+    ``resolved`` (``step_out``, see ``step_out_plain``) None whenever a saturated thruster's
+    stage-1 gradient lay within its round-off allowance (its sign unresolved: the stage-2
+    multiplier would decide) and no other test failed beyond doubt.
 
     Arranged for the common call, a free thruster inside its bounds: its round-off allowance
     e >= 0 is computed only past a bound (within them no bound is exceeded by more than e),
@@ -124,6 +125,16 @@ def step_source(n, unclipped=False, resolved=False):
     for i in range(n):
         a = [f'c[{i * ROW + j}]' for j in range(ROW)]
         e = f'({a[4]} * tn + {a[5]})'
+        m = f'{a[6]} * t0 + {a[7]} * t1 + {a[8]} * t2 + {a[9]} > {a[10]} * tn + {a[11]}'
+        if resolved:
+            # Only a release beyond doubt (g > e) counts as a change; within the allowance
+            # the multiplier's release is proposed, but the sign is flagged (cl).
+            fixed = ['        if g > e:', f'            k{i} = 0', '            ch = 1',
+                     '        elif g >= -e:', '            cl = 1', f'            if {m}:',
+                     f'                k{i} = 0']
+        else:
+            fixed = [f'        if g > e or g >= -e and {m}:', f'            k{i} = 0',
+                     '            ch = 1']
         lines += [
             f'    if k{i} == 0:',
             f'        v{i} = {a[0]} * t0 + {a[1]} * t1 + {a[2]} * t2 + {a[3]}',
@@ -143,11 +154,7 @@ def step_source(n, unclipped=False, resolved=False):
             f'        v{i} = {a[13]} if k{i} > 0 else {a[12]}',
             f'        g = {a[0]} * t0 + {a[1]} * t1 + {a[2]} * t2 + {a[3]}',
             f'        e = {a[4]} * tn + {a[5]}',
-            '        if g > e or g >= -e and '
-            f'{a[6]} * t0 + {a[7]} * t1 + {a[8]} * t2 + {a[9]} > {a[10]} * tn + {a[11]}:',
-            f'            k{i} = 0',
-            '            ch = 1',
-        ] + (['        elif g >= -e:', '            cl = 1'] if resolved else [])
+        ] + fixed
     # The common call certifies: no proposal tuple is built.
     lines += ['    if ch:', f'        return ({", ".join(_names("k", n))},)']
     if unclipped or resolved:
@@ -332,17 +339,20 @@ def step_in_plain(t0, t1, t2, tn, key, c):
 def step_out_plain(t0, t1, t2, tn, key, c):
     """Plain form of the generated ``step_out``: ``step_plain``, or None for a sign unresolved.
 
-    None when the pattern certifies but kept a saturated thruster whose stage-1 gradient g
-    lay within its round-off allowance, -e <= g <= e (the stage-2 multiplier decided).
+    None when a saturated thruster's stage-1 gradient g lay within its round-off allowance,
+    -e <= g <= e (the stage-2 multiplier would decide), unless a free thruster lay past its
+    bound or a gradient had the wrong sign beyond doubt (then step's update).
     """
+    n = len(key)
     out = step_plain(t0, t1, t2, tn, key, c)
-    if out.__class__ is not list:
+    C = np.asarray(c, dtype=float).reshape(n, ROW)
+    r1 = C[:, 0] * t0 + C[:, 1] * t1 + C[:, 2] * t2 + C[:, 3]
+    e1 = C[:, 4] * tn + C[:, 5]
+    free = np.array(key) == 0
+    sure = (free & ((r1 > C[:, 13] + e1) | (r1 < C[:, 12] - e1))) | (~free & (r1 > e1))
+    if sure.any():
         return out
-    C = np.asarray(c, dtype=float).reshape(len(key), ROW)
-    g = C[:, 0] * t0 + C[:, 1] * t1 + C[:, 2] * t2 + C[:, 3]
-    e = C[:, 4] * tn + C[:, 5]
-    fixed = np.array(key) != 0
-    return None if (fixed & (g >= -e)).any() else out
+    return None if (~free & (r1 >= -e1)).any() else out
 
 
 def pseudoinverse_plain(t0, t1, t2, tn, c):

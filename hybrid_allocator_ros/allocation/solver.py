@@ -725,23 +725,27 @@ class FaultState:
         return self._settle(t0, t1, t2, tn, key, c) if out is None else out
 
     def _settle(self, t0, t1, t2, tn, key, c):
-        """Settle an outside certificate whose stage-1 sign test the rows left unresolved.
+        """Step ``key`` outside Phi with its stage-1 signs settled from the residual.
 
-        step_out's None: a saturated thruster was kept with its gradient g within the rows'
-        round-off allowance (REL kappa^2 of the terms, for the closed form), the stage-2
-        multiplier deciding. Near dPhi every gradient is of the residual's size, and with an
-        ill-conditioned W_v or B a pattern whose gradient has the wrong sign can pass there,
-        far from the optimum in u (test_just_beyond_the_near_band_...,
-        test_a_short_set_moved_...). ``_wrong_signs`` recomputes the gradients accurately: a
-        wrong sign frees the thruster (the update, a tuple); else the certificate stands (u).
+        step_out's None: a saturated thruster's gradient g lay within the rows' round-off
+        allowance (REL kappa^2 of the terms, for the closed form), where the stage-2
+        multiplier would decide, though g is not zero: near dPhi every gradient is of the
+        residual's size, and with an ill-conditioned W_v or B a pattern whose gradient has
+        the wrong sign passed there, far from the optimum in u, and the optimum's own failed
+        (test_just_beyond_the_near_band_..., test_a_sign_the_rows_leave_...). ``_signs``
+        recomputes every saturated thruster's sign accurately; the step rule (``step``) then
+        runs on rows whose gradients are those signs, exact (+1 wrong, -1 right, 0 tied: the
+        multiplier decides): u (a list) or the update (a tuple).
         """
-        wrong = self._wrong_signs(key, t0, t1, t2)
-        if wrong:
-            return tuple(0 if i in wrong else k for i, k in enumerate(key))
-        return self._step_fn(t0, t1, t2, tn, key, c)
+        rows = list(c)
+        for i, sign in self._signs(key, t0, t1, t2).items():
+            rows[ROW * i:ROW * i + 6] = (0.0, 0.0, 0.0, float(sign), 0.0, 0.0)
+        return self._step_fn(t0, t1, t2, tn, key, tuple(rows))
 
-    def _wrong_signs(self, key, t0, t1, t2):
-        """Return the saturated thrusters of ``key`` whose W_v stage-1 gradient has the wrong sign.
+    def _signs(self, key, t0, t1, t2):
+        """Return {i: sign} of the signed W_v stage-1 gradient of ``key``'s saturated thrusters.
+
+        +1 the wrong sign (thruster i is to be freed), -1 the right one, 0 exactly zero.
 
         Not from the pattern's rows (a linear map whose coefficients carry REL kappa^2 of
         their terms) but from the residual itself: c = tau - sum of the saturated columns at
@@ -749,12 +753,12 @@ class FaultState:
         Gram-Schmidt, twice; the gradient of thruster i is -(W_v b_i) . r, signed k_i. Its
         round-off is ~ eps kappa |W_v b_i| |W_v| |c| (kappa = cond W_v * cond B_F, as the
         rows'), so a sign counts beyond REL kappa times that; one within it is decided by
-        ``_exact_gradients``. A free set that spans R^3 leaves no residual: none.
+        ``_exact_gradients``. A free set that spans R^3 leaves no residual: all zero.
         """
         al = self.alive
         free = [j for j, k in enumerate(key) if k == 0]
         if len(free) >= 3:
-            return []
+            return {i: 0 for i, k in enumerate(key) if k}
         cols, W, lo, hi = self._cols, self._W_rows, self.lo, self.hi
         fixed = [(i, hi[i] if k > 0 else lo[i]) for i, k in enumerate(key) if k]
         tau = (t0, t1, t2)
@@ -782,20 +786,20 @@ class FaultState:
         mask = sum(1 << al[j] for j in free)
         kappa = max(1.0, (self.layout.cond[mask] if free else 1.0) * self._wv_cond)
         scale = REL * kappa * math.sqrt(sum(x * x for row in W for x in row)) * mag
-        wrong, unresolved = [], []
+        signs, unresolved = {}, False
         for i, k in enumerate(key):
             if k:
                 a = A[i]
                 g = -k * math.fsum([a[0] * r[0], a[1] * r[1], a[2] * r[2]])
                 e = scale * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-                if g > e:
-                    wrong.append(i)
-                elif g >= -e:
-                    unresolved.append(i)
+                signs[i] = 1 if g > e else -1 if g < -e else 0
+                unresolved |= not signs[i]
         if unresolved:
             exact = self._exact_gradients(key, t0, t1, t2)
-            wrong += [i for i in unresolved if exact[i] > 0]
-        return wrong
+            for i, sign in signs.items():
+                if not sign:
+                    signs[i] = (exact[i] > 0) - (exact[i] < 0)
+        return signs
 
     def _exact_gradients(self, key, t0, t1, t2):
         """Return {i: k_i b_i^T Q (B u - tau)} of ``key``'s saturated thrusters, exactly.
@@ -803,7 +807,7 @@ class FaultState:
         Rational arithmetic (fractions) on the state's normalised columns, W_v and bounds as
         floats hold them: the least squares of the free columns in Q = W_v^T W_v by the
         normal equations (a column dependent on those before it dropped). Its sign is the
-        problem's own; it costs ~0.1-1 ms, so only a sign the floats leave within their
+        problem's own; it costs ~1-2 ms, so only a sign the floats leave within their
         round-off comes here.
         """
         from fractions import Fraction
