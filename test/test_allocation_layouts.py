@@ -941,6 +941,55 @@ def test_a_sign_the_rows_leave_unresolved_outside_is_settled_from_the_residual(c
     assert (err < 1e-9) if settle else (err > 1e-3)
 
 
+TARGETED = {
+    # r7's targeted fuzz, case 4246: tau 1e-7 outside an edge, W_v of condition 1e3. The
+    # optimum's gradients are right-signed within their allowance, and its multiplier failed
+    # it; the chains cycled and the exhaustive step took a pattern whose gradient had the
+    # wrong sign within its allowance (2.140e-9 against 2.142e-9): 3.3e-2 off, 4 steps.
+    4246: ([[-65.20801059012375, -94.04973636144162, 27.769988233306027, 90.45930096482944],
+            [-166.10706590347513, 128.62305896988366, -197.82700531791562, 74.64908030378471],
+            [153.16495450485442, -7.255865448671474, 142.2192037424315, -86.41305366110429]],
+           [[0.5428182814098708, -0.35105392951039993, -0.8408181171914638],
+            [-0.35105392951039993, 0.2385361972308839, 0.5631200161342677],
+            [-0.8408181171914638, 0.5631200161342677, 1.3424949802540758]],
+           [1.0, 1.0, 1.0, 1.0],
+           [-2.812028785280688, -57.940311889315495, 107.80099002096014]),
+    # Case 79: tau 1e-8 outside a vertex, W_v of condition 9.9e3, a thruster out. Gradients
+    # of ~1e-16 of tau, which the rationals settle; the chains still ran out, and the
+    # exhaustive step's certificate filter left out the optimum: 1.6e-2 off, 2 steps.
+    79: ([[-115.67883769936338, -10.713819405248001, 48.09574852734527, 39.37421755188735,
+           3.2819085898237486, -26.64251992634287],
+          [-108.28767314613431, 83.05236583964847, -110.64576261100858, 36.20921730905231,
+           29.91177833642788, 151.4269463820825],
+          [15.043917443756637, 6.908251268341428, -47.61986907379001, 29.153537919916005,
+           -11.609320564489277, -107.66962380228064]],
+         [[0.5471384492352935, 0.13765976770441102, -0.2517418188311457],
+          [0.13765976770441102, 0.05571297593573937, -0.047463738418704056],
+          [-0.2517418188311457, -0.047463738418704056, 0.1279217320494288]],
+         [1.0, 0.0, 1.0, 1.0, 1.0, 1.0],
+         [-4.778853028780543, -363.99797420269294, 115.84750546466132]),
+}
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+@pytest.mark.parametrize('case', sorted(TARGETED))
+def test_the_exhaustive_step_outside_takes_the_least_residual_among_feasible_patterns(case,
+                                                                                      compiled):
+    """Two cases of r7's targeted fuzz (tau just outside an edge or vertex), one cold call.
+
+    Both went wrong by setpoint steps on the code before: see TARGETED. Now every sign the
+    rows leave unresolved is settled (FaultState._settle), and outside Phi the exhaustive
+    step takes the feasible pattern of least W_v residual, then cost, whatever its signs.
+    """
+    B, W_v, s, tau = TARGETED[case]
+    alloc = HybridAllocator(B=B, W_v=W_v, fault_bounds=s, compiled=compiled)
+    s = np.array(s)
+    ref = exact_box(np.array(tau), np.array(B), -s, s, s, np.array(W_v))
+    r = alloc.allocate(tau)
+    np.testing.assert_allclose(r.u, ref, atol=1e-9)
+    assert r.setpoints.tolist() == alloc.output.quantise(ref).tolist()
+
+
 def _exact_gradients(st, key, t):
     """Signed stage-1 gradients k_i b_i^T Q (B u - tau) of ``key``'s saturated thrusters.
 

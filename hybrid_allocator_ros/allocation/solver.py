@@ -1284,12 +1284,18 @@ class FaultState:
         return None
 
     def exhaustive(self, t0, t1, t2, tn, inside=False):
-        """Return (u_alive, key): the lexicographic optimum, every pattern certified at once.
+        """Return (u_alive, key): the lexicographic optimum, every pattern evaluated at once.
 
-        The optimum's own pattern passes its certificate, so a certified pattern exists; among
-        several (ties within round-off, which give the same u to round-off) the least residual,
-        then the least cost, is taken. Should none pass (not met in testing), the feasible
-        pattern of least residual, then cost, is the fallback.
+        Inside Phi (the W_v = I rows) the optimum's own pattern passes its certificate, so a
+        certified pattern exists; among several (ties within round-off, which give the same u
+        to round-off) the least residual, then the least cost, is taken. Should none pass
+        (not met in testing), the feasible pattern of least residual, then cost, is the
+        fallback. Outside Phi that is the rule itself: every pattern whose free thrusters are
+        within their bounds gives a u in the box, so the least W_v residual among them is
+        stage 1's optimum and the least cost among its ties stage 2's. The sign tests are
+        not asked there: near dPhi the gradients are of the residual's size, and a sign
+        within the rows' allowance can fail the optimum's own pattern (its multiplier then
+        decides) while another passes (test_the_exhaustive_step_outside_takes_the_least_...).
         """
         tau = np.array([t0, t1, t2])
         C, (RA, Rb) = self.batch_side(inside)
@@ -1297,7 +1303,7 @@ class FaultState:
         certified = (proposal == self._keys_arr).all(axis=1)
         res = np.linalg.norm(RA @ tau + Rb, axis=1)
         cost = (U * U) @ np.array(self._w)
-        if certified.any():
+        if inside and certified.any():
             cand = np.flatnonzero(certified)
         else:
             X = C[..., 0:3] @ tau + C[..., 3]
