@@ -990,6 +990,53 @@ def test_the_exhaustive_step_outside_takes_the_least_residual_among_feasible_pat
     assert r.setpoints.tolist() == alloc.output.quantise(ref).tolist()
 
 
+@pytest.mark.parametrize('cond', [10.0, 1e3, 9.9e3])
+@pytest.mark.parametrize('seed', range(3))
+def test_w_v_up_to_the_refusal_limit_no_worse_than_the_reference(cond, seed):
+    """W_v of condition up to the refusal limit (after the rows' scaling), tau around dPhi.
+
+    The reference loses accuracy there too (BVLS on W_v B), so u is judged against it
+    lexicographically: a W_v residual no larger (to 1e-9 of the problem's scale) and, tied,
+    a cost no larger; the same setpoints unless the residual is the smaller. Points on facets,
+    edges and vertices of Phi, moved in by 1e-3 and out by 0 and 2e-9 to 0.3 (relative;
+    within 1e-9 outside the W_v = I rows decide: README, the near band), along a path with
+    the warm start and each on its own cold.
+    """
+    from hybrid_allocator_ros.allocation.allocator import WV_COND_MAX
+    rng = np.random.default_rng(2100 + seed)
+    n = 3 + seed % 4
+    B, u_min = layout(n, rng)
+    lo, hi = u_min, np.ones(n)
+    U = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    M = (U * cond ** -np.array([0.0, rng.uniform(0.2, 0.8), 1.0])) @ U.T
+    W_v = M / np.abs(B).max(axis=1)[None, :]            # after the row scaling: M itself
+    assert cond <= WV_COND_MAX
+    points = boundary_points(B, lo, hi, rng, 6)
+    for d in rng.normal(size=(12, 3)):
+        u = np.where(d @ B > 0.0, hi, lo)               # a vertex: the support point along d
+        if len(points) % 2:
+            i = rng.integers(n)                         # an edge: one thruster freed
+            u[i] = rng.uniform(lo[i], hi[i])
+        points.append(B @ u)
+    scale = np.abs(W_v).max() * (np.abs(B).sum(axis=1).max())
+    warm = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+    w = weights(np.ones(n))
+    for p in points:
+        for d in (-1e-3, 0.0, 2e-9, 1e-8, 1e-7, 1e-6, 1e-3, 0.3):
+            tau = p * (1.0 + d)
+            ref = exact_box(tau, B, lo, hi, None, W_v)
+            J1r, J2r = np.linalg.norm(W_v @ (B @ ref - tau)), w @ ref ** 2
+            cold = HybridAllocator(B=B, u_min=u_min, W_v=W_v, warm_start=False)
+            for alloc in (warm, cold):
+                r = alloc.allocate(tau)
+                J1, J2 = np.linalg.norm(W_v @ (B @ r.u - tau)), w @ r.u ** 2
+                tol = 1e-9 * scale * max(1.0, np.abs(tau).max())
+                assert J1 <= J1r + tol, (d, J1, J1r)
+                if J1 >= J1r - tol:
+                    assert J2 <= J2r + 1e-7, (d, J2, J2r)
+                    assert r.setpoints.tolist() == alloc.output.quantise(ref).tolist(), d
+
+
 def _exact_gradients(st, key, t):
     """Signed stage-1 gradients k_i b_i^T Q (B u - tau) of ``key``'s saturated thrusters.
 

@@ -24,9 +24,12 @@ biased by epsilon and slow to converge, see shared/notes/allocation-math.md, sec
    solution; inside Phi the latter. Each gets up to PDAS_STEPS primal-dual active-set updates
    (chains share the proposals they have seen; a cycle is left by changing one thruster).
    Inside Phi the stage-1 test uses W_v = I: the optimum has zero residual whatever W_v.
+   Outside, a stage-1 sign within its round-off allowance is settled from the residual
+   itself (``FaultState._settle``), not left to the stage-2 multiplier.
    Only if none certifies does the fixed-point iteration (eq. 16-21) run, to reveal more.
-3. If that stops (eq. 21 or the cap) first, every pattern is certified at once (3^n affine
-   maps, NumPy) and a certified one is taken: exact too, and bounded in time.
+3. If that stops (eq. 21 or the cap) first, every pattern is evaluated at once (3^n affine
+   maps, NumPy): inside Phi a certified one is taken, outside the feasible one of least W_v
+   residual, then cost (``exhaustive``): exact too, and bounded in time.
 
 Tolerances are scale-invariant: every sign or bound test compares a value with a bound on its
 own round-off, ``REL * (|a| . |tau| + |b|)`` propagated through the same products that built
@@ -93,7 +96,9 @@ RANK_CUT = 1e-12
 TOL_GAUGE = 1e-12
 #: Within this of 1 (relative distance outside Phi) the certificate still uses W_v = I: there
 #: the W_v least-squares optimum and the unweighted one agree to ~TOL_NEAR times the problem's
-#: sensitivity, while a weak W_v direction would make the stage-1 test blind.
+#: sensitivity (a fuzz measured up to 5e-4 of the bounds with W_v of condition 9.9e3 just
+#: outside a vertex), where every W_v gradient is of round-off's size (beyond it a sign the
+#: rows leave unresolved is settled: FaultState._settle).
 TOL_NEAR = 1e-9
 _MISSING = object()
 
