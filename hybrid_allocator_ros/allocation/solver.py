@@ -1028,19 +1028,14 @@ class FaultState:
         if self._jumped(t0, t1, t2, warm):
             return _JUMPED
         # The update next when it changes one thruster, or swaps two (one freed, one
-        # saturated: along dPhi from a facet or edge to the next); otherwise the search, its
-        # single changes first, ranked by the stage-1 gradient (_successors). Counted on
-        # random layouts' smooth commands (108 such failures): of the swaps the update was
-        # the optimum in 9 of 17, the top single in 5; of the others the top single in 63 of
-        # 91, the update in 4.
-        freed = saturated = 0
-        for a, b in zip(key, out):
-            if a != b:
-                if b:
-                    saturated += 1
-                else:
-                    freed += 1
-        if freed + saturated > 1 and not freed == saturated == 1:
+        # saturated: along dPhi from a facet or edge to the next); when it frees or saturates
+        # several, the search, its single changes first, ranked by the stage-1 gradient
+        # (_successors). Counted on random layouts' smooth commands (108 such failures): of
+        # the swaps the update was the optimum in 9 of 17, the top single in 5; of the others
+        # the top single in 63 of 91, the update in 4. The count of free thrusters tells them
+        # apart (C-level, this path runs often): it moves by at least 2 only in the latter.
+        moved = out.count(0) - key.count(0)
+        if moved > 1 or moved < -1:
             return self._search(t0, t1, t2, tn, {key: out},
                                 _successors(key, out, c, t0, t1, t2), False, None, f)
         c = patterns.get(out) or self.coefficients(out, False)
