@@ -367,28 +367,37 @@ def test_step_in_is_step_but_refuses_a_clipped_u(n):
     assert fn.source.startswith('# saturation-pattern step')
     ext = np.abs(st.B_alive).sum(axis=1)
     clipped = certified = 0
-    for tau in rng.uniform(-1.2, 1.2, (40, 3)) * ext:
+    for t, tn, key, c in _widened(st, n, rng.uniform(-1.2, 1.2, (40, 3)) * ext):
+        full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
+        assert got == codegen.step_in_plain(*t, tn, key, c), key
+        if full.__class__ is not list:
+            assert got == full
+            continue
+        certified += 1
+        row = codegen.ROW
+        x = [sum(Fraction(a) * Fraction(b) for a, b in zip(c[i * row:i * row + 3], t))
+             + Fraction(c[i * row + 3]) for i in range(n)]
+        clips = any(k == 0 and not c[i * row + 12] <= x[i] <= c[i * row + 13]
+                    for i, k in enumerate(key))
+        clipped += clips
+        assert got == (None if clips else full), key
+    assert clipped and certified > clipped
+
+
+def _widened(st, n, taus):
+    """Yield (t, tn, key, rows) for every pattern of ``st`` at each tau, rows' allowance widened.
+
+    Every row's constant allowance gets 0.05, so that steps within it (certificates a free
+    thruster's clipping or a saturated one's gradient decides) occur.
+    """
+    for tau in taus:
         t = tuple(tau.tolist())
         tn = max(abs(x) for x in t)
         for key in st._keys:
             c = list(st.coefficients(key))
             for i in range(n):
-                c[i * codegen.ROW + 5] += 0.05          # a wide allowance on every row
-            c = tuple(c)
-            full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
-            assert got == codegen.step_in_plain(*t, tn, key, c), key
-            if full.__class__ is not list:
-                assert got == full
-                continue
-            certified += 1
-            row = codegen.ROW
-            x = [sum(Fraction(a) * Fraction(b) for a, b in zip(c[i * row:i * row + 3], t))
-                 + Fraction(c[i * row + 3]) for i in range(n)]
-            clips = any(k == 0 and not c[i * codegen.ROW + 12] <= x[i] <= c[i * codegen.ROW + 13]
-                        for i, k in enumerate(key))
-            clipped += clips
-            assert got == (None if clips else full), key
-    assert clipped and certified > clipped
+                c[i * codegen.ROW + 5] += 0.05
+            yield t, tn, key, tuple(c)
 
 
 @pytest.mark.parametrize('n', [4, 6])
@@ -410,30 +419,23 @@ def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
     ext = np.abs(st.B_alive).sum(axis=1)
     row = codegen.ROW
     unresolved = certified = 0
-    for tau in rng.uniform(-1.5, 1.5, (40, 3)) * ext:
-        t = tuple(tau.tolist())
-        tn = max(abs(x) for x in t)
-        for key in st._keys:
-            c = list(st.coefficients(key))
-            for i in range(n):
-                c[i * row + 5] += 0.05
-            c = tuple(c)
-            full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
-            assert got == codegen.step_out_plain(*t, tn, key, c), key
-            certified += full.__class__ is list
-            tq = [Fraction(x) for x in t]
-            amb = sure = False
-            for i, k in enumerate(key):
-                r = c[i * row:i * row + row]
-                v = sum(Fraction(a) * b for a, b in zip(r[0:3], tq)) + Fraction(r[3])
-                e = Fraction(r[4]) * Fraction(tn) + Fraction(r[5])
-                if k:
-                    amb |= -e <= v <= e
-                    sure |= v > e
-                else:
-                    sure |= v > Fraction(r[13]) + e or v < Fraction(r[12]) - e
-            unresolved += amb and not sure
-            assert got == (None if amb and not sure else full), key
+    for t, tn, key, c in _widened(st, n, rng.uniform(-1.5, 1.5, (40, 3)) * ext):
+        full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
+        assert got == codegen.step_out_plain(*t, tn, key, c), key
+        certified += full.__class__ is list
+        tq = [Fraction(x) for x in t]
+        amb = sure = False
+        for i, k in enumerate(key):
+            r = c[i * row:i * row + row]
+            v = sum(Fraction(a) * b for a, b in zip(r[0:3], tq)) + Fraction(r[3])
+            e = Fraction(r[4]) * Fraction(tn) + Fraction(r[5])
+            if k:
+                amb |= -e <= v <= e
+                sure |= v > e
+            else:
+                sure |= v > Fraction(r[13]) + e or v < Fraction(r[12]) - e
+        unresolved += amb and not sure
+        assert got == (None if amb and not sure else full), key
     assert unresolved and certified
 
 
