@@ -108,7 +108,7 @@ _LAYOUTS = {}
 class Weighting:
     """W_v and what the certificate derives from it (shared by an allocator's fault states)."""
 
-    __slots__ = ('W_v', 'Q', 'identity', 'cond', 'Q_lists', 'absQ_lists', 'sides')
+    __slots__ = ('W_v', 'Q', 'identity', 'cond', 'Q_lists', 'absQ_lists', 'sides', 'W_rows')
 
 
 def weighting(W_v, cond=None):
@@ -123,6 +123,8 @@ def weighting(W_v, cond=None):
     wt.cond = 1.0 if wt.identity else (
         float(np.linalg.cond(wt.W_v)) if cond is None else float(cond))
     eye = IDENTITY
+    # W_v's rows as floats, for FaultState._signs (the outside certificate's settling).
+    wt.W_rows = eye if wt.identity else Wl
     Ql = wt.Q.tolist()
     wt.Q_lists = {True: eye, False: Ql}
     wt.absQ_lists = {True: eye, False: [[abs(x) for x in r] for r in Ql]}
@@ -326,7 +328,7 @@ class FaultState:
         # Outside Phi (the W_v rows): a sign left unresolved by the rows is settled (_settle).
         self._step_out_fn = codegen.compiled('step_out', na) if compiled else \
             codegen.step_out_plain
-        self._W_rows = IDENTITY if self._identity_W else self.W_v.tolist()
+        self._W_rows = w_shared.W_rows
         # Outside range(B) means outside Phi: orthonormal normals of range(B) when B lost rank.
         if self.rank < 3:
             U_svd = np.linalg.svd(np.array(self.B_rows))[0]
