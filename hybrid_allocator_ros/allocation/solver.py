@@ -61,6 +61,7 @@ gauge names (``_search``, ``_entering``). Otherwise the gauge decides the side; 
 pseudoinverse (steps 1-2) comes next, with what the warm start saw fail not redone.
 """
 
+from fractions import Fraction
 import itertools
 import math
 
@@ -817,7 +818,6 @@ class FaultState:
         problem's own; it costs ~1-2 ms, so only a sign the floats leave within their
         round-off comes here.
         """
-        from fractions import Fraction
         cols = [[Fraction(x) for x in col] for col in self._cols]
         W = [[Fraction(x) for x in row] for row in self._W_rows]
         Q = [[sum(W[k][r] * W[k][s] for k in range(3)) for s in range(3)] for r in range(3)]
