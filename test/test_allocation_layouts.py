@@ -1748,3 +1748,64 @@ def test_rank_deficient_fault_state_takes_w_v_and_the_units(W_v, mode):
                             np.eye(3) if W_v is None else np.diag(W_v))
             np.testing.assert_allclose(r.u, ref, rtol=0, atol=1e-9)
             assert r.region == 'outside'
+
+
+# r7-review fuzz, seed 147: thrusters 0 and 1 parallel (column 1 = 1.84 column 0), asymmetric
+# bounds, a diagonal W_v; tau outside Phi, along a smooth path (two calls, the warm start).
+PARALLEL_B = [[-17.52151073043387, -32.2634778930104, -135.76388826456548, -29.742293407384185],
+              [-10.081903662991891, -18.564453770839023, -135.72653121241302,
+               -0.8597494781772324],
+              [-10.641193178725542, -19.59430931265156, 31.501855159188377, -5.112229699617682]]
+PARALLEL_BOX = ([-0.33400267516163434, -0.9430007018359827, -0.7797489427488531,
+                 -0.5551614745599646],
+                [0.9361347023234197, 0.6414259922390335, 0.7603373385682612, 0.710473344577115])
+PARALLEL_W_V = [6.742351374107079, 9.404304457748717, 0.27273587746459294]
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_a_saturated_thruster_parallel_to_a_free_one_is_settled_by_its_multiplier(compiled):
+    """Outside Phi, thruster 0 at its bound, thruster 1 (parallel to it) free: stage 2 decides.
+
+    The problem's stage-1 gradient of thruster 0 is exactly zero there (its column lies in the
+    free set's span: Layout counts the pair as rank 1), so which of the two carries the shared
+    direction is the cost's choice (the stage-2 multiplier). The normalised columns are
+    parallel only to round-off, and rational arithmetic on them (FaultState._exact_gradients)
+    gave that zero a sign (-2.4e-18: keep), which certified the dearer split: u 9.8e-2 off,
+    at the same residual (main at a092ebb; 2093c0c was exact).
+    """
+    lo, hi = (np.array(x) for x in PARALLEL_BOX)
+    alloc = HybridAllocator(B=PARALLEL_B, W_v=PARALLEL_W_V, u_min=lo, u_max=hi,
+                            compiled=compiled)
+    alloc.allocate([2.2828744742241334, 122.7734313716446, -13.924982561182938])
+    tau = np.array([5.941027887000871, 123.6094942825984, -14.726350568176752])
+    r = alloc.allocate(tau)
+    ref = exact_box(tau, np.array(PARALLEL_B), lo, hi, None, np.diag(PARALLEL_W_V))
+    assert r.region == 'outside'
+    np.testing.assert_allclose(r.u, ref, atol=1e-9)
+
+
+def test_signs_of_thrusters_dependent_on_the_free_set_are_zero():
+    """A saturated column in the free columns' span has a stage-1 gradient of exactly zero.
+
+    Whatever the pattern (one, two or three free thrusters, the pair 0, 1 parallel), and
+    tau: the residual of the free set's least squares is W_v-orthogonal to its span.
+    """
+    lo, hi = (np.array(x) for x in PARALLEL_BOX)
+    alloc = HybridAllocator(B=PARALLEL_B, W_v=PARALLEL_W_V, u_min=lo, u_max=hi)
+    st = alloc._state
+    rng = np.random.default_rng(5)
+    checked = 0
+    for key in itertools.product((0, 1, -1), repeat=4):
+        free = [j for j, k in enumerate(key) if k == 0]
+        Bf = np.array(PARALLEL_B)[:, free]
+        for i in (j for j, k in enumerate(key) if k):
+            col = np.array(PARALLEL_B)[:, i]
+            dependent = len(free) and np.linalg.matrix_rank(
+                np.column_stack([Bf, col]), tol=1e-9 * np.abs(col).max()) == \
+                np.linalg.matrix_rank(Bf, tol=1e-9 * np.abs(col).max())
+            if not dependent:
+                continue
+            for t in rng.normal(size=(3, 3)):
+                assert st._signs(key, *t)[i] == 0, (key, i)
+                checked += 1
+    assert checked > 50
