@@ -757,15 +757,18 @@ class FaultState:
 
         Not from the pattern's rows (a linear map whose coefficients carry REL kappa^2 of
         their terms) but from the residual itself: c = tau - sum of the saturated columns at
-        their bounds (math.fsum), r = W_v c less its projection on W_v B_F by modified
-        Gram-Schmidt, twice; the gradient of thruster i is -(W_v b_i) . r, signed k_i. Its
+        their bounds (math.fsum), r = W_v c less its projection on W_v B_F (B_F: the free
+        columns ``Layout`` counts independent, ``_independent``) by modified Gram-Schmidt,
+        twice; the gradient of thruster i is -(W_v b_i) . r, signed k_i, and exactly zero
+        for a b_i in B_F's span (Layout's rank, the rows' own judgement of dependence). Its
         round-off is ~ eps kappa |W_v b_i| |W_v| |c| (kappa = cond W_v * cond B_F, as the
         rows'), so a sign counts beyond REL kappa times that; one within it is decided by
-        ``_exact_gradients``. A free set that spans R^3 leaves no residual: all zero.
+        ``_exact_gradients``. A free set of rank 3 leaves no residual: all zero.
         """
         al = self.alive
-        free = [j for j, k in enumerate(key) if k == 0]
-        if len(free) >= 3:
+        rank = self.layout.rank
+        free, mask = self._independent(key)
+        if len(free) == 3:
             return {i: 0 for i, k in enumerate(key) if k}
         cols, W, lo, hi = self._cols, self._W_rows, self.lo, self.hi
         fixed = [(i, hi[i] if k > 0 else lo[i]) for i, k in enumerate(key) if k]
@@ -784,19 +787,24 @@ class FaultState:
                     d = q[0] * v[0] + q[1] * v[1] + q[2] * v[2]
                     v = [v[0] - d * q[0], v[1] - d * q[1], v[2] - d * q[2]]
             nv = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-            if nv > RANK_CUT * math.sqrt(sum(x * x for x in A[j])):
+            if nv > 0.0:
                 basis.append([v[0] / nv, v[1] / nv, v[2] / nv])
         r = Wc
         for _ in range(2):
             for q in basis:
                 d = q[0] * r[0] + q[1] * r[1] + q[2] * r[2]
                 r = [r[0] - d * q[0], r[1] - d * q[1], r[2] - d * q[2]]
-        mask = sum(1 << al[j] for j in free)
         kappa = max(1.0, (self.layout.cond[mask] if free else 1.0) * self._wv_cond)
         scale = REL * kappa * math.sqrt(sum(x * x for row in W for x in row)) * mag
         signs, unresolved = {}, False
         for i, k in enumerate(key):
             if k:
+                if rank[mask | 1 << al[i]] == len(free):
+                    # b_i in the free columns' span (to RANK_CUT, as Layout counts ranks): the
+                    # residual is W_v-orthogonal to it, so g is exactly zero; the rationals on
+                    # columns parallel only to round-off would give it a sign of ~1e-18.
+                    signs[i] = 0
+                    continue
                 a = A[i]
                 g = -k * math.fsum([a[0] * r[0], a[1] * r[1], a[2] * r[2]])
                 e = scale * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
@@ -805,9 +813,23 @@ class FaultState:
         if unresolved:
             exact = self._exact_gradients(key, t0, t1, t2)
             for i, sign in signs.items():
-                if not sign:
+                if not sign and i in exact:
                     signs[i] = (exact[i] > 0) - (exact[i] < 0)
         return signs
+
+    def _independent(self, key):
+        """Return (free thrusters of ``key`` with independent columns, their global mask).
+
+        Chosen in thruster order by ``Layout``'s ranks (RANK_CUT), so that a column parallel
+        to an earlier one to round-off counts as dependent here as it does in the rows.
+        """
+        al, rank = self.alive, self.layout.rank
+        free, mask = [], 0
+        for j, k in enumerate(key):
+            if k == 0 and rank[mask | 1 << al[j]] > len(free):
+                free.append(j)
+                mask |= 1 << al[j]
+        return free, mask
 
     def _exact_gradients(self, key, t0, t1, t2):
         """Return {i: k_i b_i^T Q (B u - tau)} of ``key``'s saturated thrusters, exactly.
@@ -828,12 +850,8 @@ class FaultState:
                  for i, k in enumerate(key) if k]
         tau = (Fraction(t0), Fraction(t1), Fraction(t2))
         c = [tau[r] - sum(cols[i][r] * v for i, v in fixed) for r in range(3)]
-        free = []
-        for j in (j for j, k in enumerate(key) if k == 0):
-            G = [[qdot(cols[a], cols[b]) for b in free + [j]] for a in free + [j]]
-            det = G[0][0] if len(G) == 1 else G[0][0] * G[1][1] - G[0][1] * G[1][0]
-            if det != 0 and len(free) < 2:
-                free.append(j)
+        # The free columns _signs projects on (Layout's independent ones, at most two).
+        free, mask = self._independent(key)
         G = [[qdot(cols[a], cols[b]) for b in free] for a in free]
         h = [qdot(cols[a], c) for a in free]
         if len(free) == 2:
@@ -843,7 +861,10 @@ class FaultState:
         else:
             x = [h[0] / G[0][0]] if free else []
         res = [sum(cols[j][r] * xj for j, xj in zip(free, x)) - c[r] for r in range(3)]
-        return {i: (1 if key[i] > 0 else -1) * qdot(cols[i], res) for i, _ in fixed}
+        rank, al = self.layout.rank, self.alive
+        # A column in the free span has gradient exactly zero (see _signs): left out.
+        return {i: (1 if key[i] > 0 else -1) * qdot(cols[i], res) for i, _ in fixed
+                if rank[mask | 1 << al[i]] > len(free)}
 
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
