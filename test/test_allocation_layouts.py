@@ -1809,3 +1809,42 @@ def test_signs_of_thrusters_dependent_on_the_free_set_are_zero():
                 assert st._signs(key, *t)[i] == 0, (key, i)
                 checked += 1
     assert checked > 50
+
+
+# r7-review exhaustive fuzz, seed 58: a thruster out, W_v of condition ~1e3 (rows scaled), tau
+# 1.7e-9 outside Phi by the gauge at a vertex; the free set (0, 2, 3) of condition ~1.7e4.
+CLIP_B = [[23.826295038527302, -170.6498110886948, 89.10616129599072, 3.9034181029999764,
+           106.77857867443153],
+          [-188.1338870738793, 54.80035338254309, -47.57779194646181, -57.046134964965574,
+           42.218013873334186],
+          [-106.91419037603131, -121.23487396647228, 18.407949070715876, -34.21809613038064,
+           -30.138195816597143]]
+CLIP_BOX = ([-0.30605096949446264, -0.7780824195634306, -0.364245614473947, -0.4132897179444356,
+             -0.8903474255480175],
+            [0.7315625801445154, 0.5181999025193814, 0.6956974952445772, 0.6830793414020591,
+             0.5687600985223626])
+CLIP_W_V = [[0.0004003695470644022, 0.00014957444942933435, 0.0013047271255308118],
+            [0.00016489923076123627, 0.0014705051036724213, 0.0029708609949464435],
+            [0.0009269182755916019, 0.001914444887607104, 0.006506385604090668]]
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_the_exhaustive_step_outside_judges_a_pattern_by_the_u_it_returns(monkeypatch,
+                                                                          compiled):
+    """The exhaustive step (no seeds, no iteration): a pattern's residual is its clipped u's.
+
+    Pattern (0, 0, 0, -1) (free set of rank 3: residual 0) has thruster 0's closed form 1.5e-6
+    past its bound, within its allowance (2.3e-6), so it counts as feasible; its u is clipped
+    there, and misses tau by 1.8e-6 (in W_v's terms) where the optimum's, (1, 0, 1, 0), misses
+    it by 2.6e-10. Judged by the unclipped closed form's residual (0) it won: u 4.9e-6 off.
+    """
+    monkeypatch.setattr(solver.FaultState, 'PDAS_STEPS', 0)
+    s = np.array([1.0, 0.0, 1.0, 1.0, 1.0])
+    u_min, u_max = (np.array(x) for x in CLIP_BOX)
+    alloc = HybridAllocator(B=CLIP_B, W_v=CLIP_W_V, fault_bounds=s, u_min=u_min, u_max=u_max,
+                            max_iterations=0, warm_start=False, compiled=compiled)
+    tau = np.array([-12.98232905749465, -247.28719893216035, -61.948266479184426])
+    r = alloc.allocate(tau)
+    assert r.region == 'outside' and r.iterations == 0
+    ref = exact_box(tau, np.array(CLIP_B), s * u_min, s * u_max, s, np.array(CLIP_W_V))
+    np.testing.assert_allclose(r.u, ref, atol=1e-9)
