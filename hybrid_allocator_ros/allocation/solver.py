@@ -502,7 +502,8 @@ class FaultState:
         C[..., 11] = relp * (np.einsum('pij,pj->pi', Mpa, tfa) + wb)
         C[..., 12] = lo
         C[..., 13] = hi
-        # Residuals W_v (B u - tau) of every pattern, for the exhaustive step's tie-break.
+        # Residual maps W_v (B u - tau) of every pattern's unclipped closed form (the exhaustive
+        # step judges the clipped u it returns instead).
         Rp = R[free_id]
         res = (W_v[None] @ Rp, -np.einsum('ij,pjk,pk->pi', W_v, Rp, t_fix))
         return C, res, K[-1], float(rel[-1])
@@ -1314,17 +1315,21 @@ class FaultState:
         to round-off) the least residual, then the least cost, is taken. Should none pass
         (not met in testing), the feasible pattern of least residual, then cost, is the
         fallback. Outside Phi that is the rule itself: every pattern whose free thrusters are
-        within their bounds gives a u in the box, so the least W_v residual among them is
+        within their bounds gives a u in the box, so the least W_v residual of those u is
         stage 1's optimum and the least cost among its ties stage 2's. The sign tests are
         not asked there: near dPhi the gradients are of the residual's size, and a sign
         within the rows' allowance can fail the optimum's own pattern (its multiplier then
         decides) while another passes (test_the_exhaustive_step_outside_takes_the_least_...).
         """
         tau = np.array([t0, t1, t2])
-        C, (RA, Rb) = self.batch_side(inside)
+        C = self.batch_side(inside)[0]
         proposal, U = codegen.evaluate_patterns(tau, tn, self._keys_arr, C)
         certified = (proposal == self._keys_arr).all(axis=1)
-        res = np.linalg.norm(RA @ tau + Rb, axis=1)
+        # The residual of the u returned, free thrusters clipped: a closed form past its bound
+        # within its allowance (an ill-conditioned set: up to ~1e-6) would otherwise be judged
+        # by a residual its clipped u does not have.
+        W = self.W_v if not inside else np.eye(3)
+        res = np.linalg.norm((U @ self.B_alive.T - tau) @ W.T, axis=1)
         cost = (U * U) @ np.array(self._w)
         if inside and certified.any():
             cand = np.flatnonzero(certified)
