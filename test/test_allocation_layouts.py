@@ -500,10 +500,8 @@ def test_each_side_of_the_batch_is_built_alone_and_alike():
     tn = max(abs(x) for x in tau)
     u, key = lone.exhaustive(*tau, tn, False)
     assert set(lone._batch) == {False}
-    C_in, R_in, C_out, R_out = both.batch()
-    C, (RA, Rb) = lone.batch_side(False)
-    assert np.array_equal(C, C_out) and np.array_equal(RA, R_out[0]) and \
-        np.array_equal(Rb, R_out[1])
+    C_in, C_out = both.batch()
+    assert np.array_equal(lone.batch_side(False), C_out)
     assert (u, key) == both.exhaustive(*tau, tn, False)
     # And the optimum (normalised units, the state's own W_v) against the reference.
     ref = exact_box(tau, lone.B_alive, lone.lo, lone.hi, s=s, W_v=lone.W_v)
@@ -519,7 +517,7 @@ def test_plain_python_rows_equal_the_numpy_batch(n):
     Wq, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     W_v = Wq @ np.diag([1.0, 0.5, 0.1]) @ Wq.T
     state = HybridAllocator(B=B, fault_bounds=s, u_min=u_min, W_v=W_v)._state
-    C_in, _, C_out, _ = state.batch()
+    C_in, C_out = state.batch()
     used = 0
     for inside, C in ((True, C_in), (False, C_out)):
         for key in state._keys:

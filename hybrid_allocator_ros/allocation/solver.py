@@ -307,7 +307,7 @@ class FaultState:
             P = [c[j * ROW:j * ROW + 3] for j in range(na)]
             rel = entry[1]                              # _rel of the set, from the batch
         else:
-            C_in = self.batch_side(True)[0]
+            C_in = self.batch_side(True)
             P = C_in[self._index[self.free_key], :, 0:3].tolist()
             rel = self._batch_rel_free
         self._P = P
@@ -315,7 +315,7 @@ class FaultState:
         # pseudoinverse step returns when feasible is a least-squares one, and it must be W_v's
         # (the W_v = I rows' is the optimum of another problem: the rows scaled to 1).
         Pu = P if self.rank == 3 or self._identity_W else \
-            self.batch_side(False)[0][self._index[self.free_key], :, 0:3].tolist()
+            self.batch_side(False)[self._index[self.free_key], :, 0:3].tolist()
         pc = []
         for j in range(na):
             row = Pu[j]
@@ -399,11 +399,11 @@ class FaultState:
                     tuple(tuple(r) for r in (eta * H - np.eye(na)).tolist()))
 
     def batch(self):
-        """Return (C_in, R_in, C_out, R_out): every pattern's rows at once (NumPy, cached)."""
-        return self.batch_side(True) + self.batch_side(False)
+        """Return (C_in, C_out): every pattern's rows at once (NumPy, cached)."""
+        return self.batch_side(True), self.batch_side(False)
 
     def batch_side(self, inside):
-        """Return (C, residual maps) of every pattern for one side of Phi (NumPy, cached).
+        """Return C, the rows of every pattern for one side of Phi (NumPy, cached).
 
         Each side is built when first needed: the exhaustive step and a pattern closed_form
         cannot solve need one side, and outside Phi with a W_v other than I the two differ.
@@ -414,12 +414,12 @@ class FaultState:
             if inside or self._identity_W:
                 # Inside Phi the optimum has zero residual whatever W_v, so the certificate
                 # there uses W_v = I (its tests then cannot be fooled by a small weight).
-                C, R, _, self._batch_rel_free = self._pattern_arrays(np.eye(3), svd)
-                self._batch[True] = side = (C, R)
+                side, _, self._batch_rel_free = self._pattern_arrays(np.eye(3), svd)
+                self._batch[True] = side
                 if self._identity_W:
                     self._batch[False] = side
             else:
-                self._batch[False] = side = self._pattern_arrays(self.W_v, svd)[:2]
+                self._batch[False] = side = self._pattern_arrays(self.W_v, svd)[0]
         return side
 
     # -- construction ------------------------------------------------------------------------
@@ -451,7 +451,7 @@ class FaultState:
         return self._svd
 
     def _pattern_arrays(self, W_v, svd):
-        """Return (C, residual maps, P, rel of the all-free set) for stage-1 weighting W_v."""
+        """Return (C, P, rel of the all-free set) for stage-1 weighting W_v."""
         Ba, w = self.B_alive, self.w_alive
         lo, hi = np.array(self.lo), np.array(self.hi)
         keys, index, Kk, free_id, masks = _layout(len(self.alive))[:5]
@@ -502,11 +502,7 @@ class FaultState:
         C[..., 11] = relp * (np.einsum('pij,pj->pi', Mpa, tfa) + wb)
         C[..., 12] = lo
         C[..., 13] = hi
-        # Residual maps W_v (B u - tau) of every pattern's unclipped closed form (the exhaustive
-        # step judges the clipped u it returns instead).
-        Rp = R[free_id]
-        res = (W_v[None] @ Rp, -np.einsum('ij,pjk,pk->pi', W_v, Rp, t_fix))
-        return C, res, K[-1], float(rel[-1])
+        return C, K[-1], float(rel[-1])
 
     def _build_gauge(self, na):
         """Gauge rows of Phi about its centre c = B (lo + hi) / 2 (geometry.zonotope_facets)."""
@@ -560,7 +556,7 @@ class FaultState:
             if entry is not None:
                 c = self._rows_fn(key, entry[0], self._state_rows, entry[1])
             else:
-                c = tuple(self.batch_side(inside)[0][k].ravel().tolist())
+                c = tuple(self.batch_side(inside)[k].ravel().tolist())
             cache[key] = c
         return c
 
@@ -1322,7 +1318,7 @@ class FaultState:
         decides) while another passes (test_the_exhaustive_step_outside_takes_the_least_...).
         """
         tau = np.array([t0, t1, t2])
-        C = self.batch_side(inside)[0]
+        C = self.batch_side(inside)
         proposal, U = codegen.evaluate_patterns(tau, tn, self._keys_arr, C)
         certified = (proposal == self._keys_arr).all(axis=1)
         # The residual of the u returned, free thrusters clipped: a closed form past its bound
