@@ -360,12 +360,7 @@ def test_step_in_is_step_but_refuses_a_clipped_u(n):
     # free thruster's closed form (x past its bound within the round-off allowance). The
     # allowance is widened here so that such certificates occur; x is worked out in rationals.
     from fractions import Fraction
-    rng = np.random.default_rng(67 + n)
-    B, u_min = layout(n, rng)
-    st = HybridAllocator(B=B, u_min=u_min)._state
-    fn = codegen.compiled('step_in', n)
-    assert fn.source.startswith('# saturation-pattern step')
-    ext = np.abs(st.B_alive).sum(axis=1)
+    rng, st, fn, ext = _step_case('step_in', n, 67)
     clipped = certified = 0
     for t, tn, key, c in _widened(st, n, rng.uniform(-1.2, 1.2, (40, 3)) * ext):
         full, got = codegen.step_plain(*t, tn, key, c), fn(*t, tn, key, c)
@@ -382,6 +377,16 @@ def test_step_in_is_step_but_refuses_a_clipped_u(n):
         clipped += clips
         assert got == (None if clips else full), key
     assert clipped and certified > clipped
+
+
+def _step_case(kind, n, seed):
+    """Return (rng, state, generated fn, extent) of a random n-thruster layout for ``kind``."""
+    rng = np.random.default_rng(seed + n)
+    B, u_min = layout(n, rng)
+    st = HybridAllocator(B=B, u_min=u_min)._state
+    fn = codegen.compiled(kind, n)
+    assert fn.source.startswith('# saturation-pattern step')
+    return rng, st, fn, np.abs(st.B_alive).sum(axis=1)
 
 
 def _widened(st, n, taus):
@@ -411,12 +416,7 @@ def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
     compiled and plain agree.
     """
     from fractions import Fraction
-    rng = np.random.default_rng(71 + n)
-    B, u_min = layout(n, rng)
-    st = HybridAllocator(B=B, u_min=u_min)._state
-    fn = codegen.compiled('step_out', n)
-    assert fn.source.startswith('# saturation-pattern step')
-    ext = np.abs(st.B_alive).sum(axis=1)
+    rng, st, fn, ext = _step_case('step_out', n, 71)
     row = codegen.ROW
     unresolved = certified = 0
     for t, tn, key, c in _widened(st, n, rng.uniform(-1.5, 1.5, (40, 3)) * ext):
