@@ -406,14 +406,15 @@ def _widened(st, n, taus):
 
 
 @pytest.mark.parametrize('n', [4, 6])
-def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
-    """step_out: step's proposal or u, or None for a sign within its allowance.
+def test_step_out_is_step_but_leaves_a_test_within_its_allowance_unresolved(n):
+    """step_out: step's proposal or u, or None for a test within its allowance.
 
-    None where a saturated thruster's gradient g lay within its allowance e and nothing else
-    failed beyond doubt (a free thruster past its bound by more than its allowance, a
-    gradient beyond it: worked out in rationals). The allowance is widened so that such
-    steps occur (inside Phi, where n > 3 leaves the stage-2 multipliers to decide);
-    compiled and plain agree.
+    None where a saturated thruster's nonzero gradient g lay within its allowance e, or a
+    free thruster past its bound by no more than its allowance (step clips it), and nothing
+    else failed beyond doubt (a free thruster past its bound by more than its allowance, a
+    gradient beyond it, or exactly zero with its multiplier's release: worked out in
+    rationals). The allowance is widened so that such steps occur (inside Phi, where n > 3
+    leaves the stage-2 multipliers to decide); compiled and plain agree.
     """
     from fractions import Fraction
     rng, st, fn, ext = _step_case('step_out', n, 71)
@@ -430,10 +431,13 @@ def test_step_out_is_step_but_leaves_a_sign_within_its_allowance_unresolved(n):
             v = sum(Fraction(a) * b for a, b in zip(r[0:3], tq)) + Fraction(r[3])
             e = Fraction(r[4]) * Fraction(tn) + Fraction(r[5])
             if k:
-                amb |= -e <= v <= e
-                sure |= v > e
+                m = sum(Fraction(a) * b for a, b in zip(r[6:9], tq)) + Fraction(r[9])
+                amb |= v != 0 and -e <= v <= e
+                sure |= v > e or v == 0 and m > Fraction(r[10]) * Fraction(tn) + Fraction(r[11])
             else:
-                sure |= v > Fraction(r[13]) + e or v < Fraction(r[12]) - e
+                lo, hi = Fraction(r[12]), Fraction(r[13])
+                amb |= v > hi or v < lo
+                sure |= v > hi + e or v < lo - e
         unresolved += amb and not sure
         assert got == (None if amb and not sure else full), key
     assert unresolved and certified
@@ -909,6 +913,183 @@ def test_a_short_set_moved_to_the_closed_form_by_its_own_w_v_factor_keeps_a_sign
     ref = exact_box(np.array(tau), np.array(B), np.array(u_min), np.array(u_max),
                     W_v=np.array(W_v))
     np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-6)
+
+
+def _j1(B, W_v, u, tau):
+    return float(np.linalg.norm(np.asarray(W_v) @ (np.asarray(B) @ u - tau)))
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_a_free_thruster_the_rows_would_clip_is_settled_from_the_residual(compiled):
+    """A targeted fuzz (r8, case 4072): tau 5e-12 outside a vertex of Phi, W_v cond 9.9e3.
+
+    The warm pattern frees thrusters 0, 2 and 4 (a set of rank 3); its rows put thruster 4
+    at 1 + 3.9e-8, past its bound by less than their round-off allowance (REL kappa^2 with
+    kappa = cond W_v cond B_F: 2.6e-6), so they clipped it and certified a u whose others
+    stayed where 4's overshoot put them: its residual J1 = |W_v (B u - tau)| was 7.3e-7, the
+    optimum's (thruster 4 saturated, a cold start's answer) 1e-13, and u was 5.2e-4 of the
+    bounds away. Now a clip within the allowance is left unresolved by step_out and the
+    free thrusters are computed again accurately (``FaultState._free_values``, allowance
+    1e-12 here). The independent reference misses this one itself (J1 2.1e-9, its stage 1
+    stops short), so the test holds u to the cold start and J1 to below the reference's.
+    """
+    B = [[-59.95466407176941, -118.89270883645544, -40.125527406229054, -34.63895722870634,
+          11.192781084243663],
+         [-65.18305685680306, 61.73799510294824, -2.4326001113122433, 85.92808560359173,
+          32.10281169372924],
+         [-14.218621099038609, 64.3150126976171, -14.055676604013877, 53.01448043640948,
+          0.478590191951591]]
+    W_v = [[0.2814404927051306, 0.2989629236036357, 0.06442623555645162],
+           [0.2989629236036357, 0.31857377473836623, 0.06729841730661193],
+           [0.06442623555645162, 0.06729841730661193, 0.016396350928946705]]
+    s = np.array([0.26478198740634734, 1.0, 0.9085053028389356, 0.6596181574770764, 1.0])
+    taus = [[-78.32382337653539, 169.95075312882588, 116.26422302985034],
+            [-78.32390170043709, 169.95092307974897, 116.26433929418964],
+            [-78.32390170082871, 169.95092308059873, 116.26433929477096]]
+    warm = HybridAllocator(B=B, W_v=W_v, fault_bounds=s, compiled=compiled)
+    for tau in taus[:2]:
+        warm.allocate(tau)
+    u = warm.allocate(taus[2]).u
+    cold = HybridAllocator(B=B, W_v=W_v, fault_bounds=s, compiled=compiled,
+                           warm_start=False).allocate(taus[2]).u
+    ref = exact_box(np.array(taus[2]), np.array(B), -s, s, s, np.array(W_v))
+    assert np.all(np.abs(u) <= s)
+    np.testing.assert_allclose(u, cold, atol=1e-9)
+    assert _j1(B, W_v, u, taus[2]) < 1e-3 * _j1(B, W_v, ref, taus[2])
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_on_dphi_a_short_free_set_with_a_residual_does_not_certify(compiled):
+    """A targeted fuzz (r8, case 972): tau on dPhi (gauge 1 to round-off), W_v cond 10, n = 6.
+
+    Inside Phi the W_v = I rows decide. The pattern (-1, 0, 1, -1, 0, 1) frees two thrusters
+    (rank 2): tau is off their plane, its residual 8.6e-7, but thruster 5's stage-1 gradient
+    lay within the rows' allowance and its multiplier kept it saturated: u 1.7e-5 of the
+    bounds from the optimum, which frees it (0.999998). A nonzero gradient within the
+    allowance is now settled from the residual inside Phi too (``FaultState._signs``: one of
+    round-off's size counts as zero there, the optimum's own having none). The reference
+    (scipy, quadprog) decides this one.
+    """
+    B = [[-147.95713552230285, -119.30105649872847, 13.986230748211586, -93.649576223469,
+          91.4304973291551, -20.285887211524198],
+         [76.36225128507994, 1.7855085746468806, -80.52802060381347, 14.052939054493445,
+          -10.50603835268378, 158.25826765587271],
+         [14.841982440168335, -17.66415459289131, -34.92594123587582, 45.92293475030401,
+          12.289485605855907, 19.02319846175105]]
+    W_v = [[0.4724712853982931, 0.1643189416380298, -0.046876604889064276],
+           [0.1643189416380298, 0.3672389348012493, -0.000600371454647396],
+           [-0.04687660488906429, -0.0006003714546473839, 0.20356911279953413]]
+    tau = [389.0975667704039, -18.43385642060838, -54.36770336014439]
+    s = np.ones(6)
+    for warm_start in (True, False):
+        alloc = HybridAllocator(B=B, W_v=W_v, compiled=compiled, warm_start=warm_start)
+        alloc.allocate([389.0971776728371, -18.433837986751957, -54.367648992441026])
+        u = alloc.allocate(tau).u
+        ref = exact_box(np.array(tau), np.array(B), -s, s, s, np.array(W_v))
+        np.testing.assert_allclose(u, ref, atol=1e-8)
+        assert _j1(B, W_v, u, tau) < 1e-9
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_asymmetric_bounds_a_clipped_free_thruster_outside_is_settled(compiled):
+    """A targeted fuzz (r8, case 5871): tau 1e-11 outside a vertex, asymmetric bounds.
+
+    W_v cond 5e3. The optimum frees thrusters 0, 2 and 3; the rows put 0 past its bound
+    within their allowance (1.6e-7 of it) and clipped it: J1 2.9e-7, where the optimum's is
+    round-off (3e-13: tau is within that of Phi in W_v's metric). The reference's stage 1
+    stops at 1.9e-10; u must do at least as well.
+    """
+    B = [[53.957962181136985, 150.61790722953646, 17.99981221223597, -51.637482792891355],
+         [-39.51608396051081, -52.76468119076219, 155.45251850793068, 29.353155264897325],
+         [36.3194243018133, -38.65757041045178, -100.9193582324675, -28.940780033267743]]
+    W_v = [[0.6366440575854821, -0.14692349746085745, 0.27315404903667667],
+           [-0.14692349746085745, 0.25782904621749647, 0.04510382569142529],
+           [0.27315404903667667, 0.045103825691425306, 0.16973369261181132]]
+    u_min = np.array([-0.9786049231738261, -0.814951890811394, -0.7336225107467194,
+                      -0.608716828410562])
+    u_max = np.array([0.7587542190564591, 0.5813041595352455, 0.369631158859546,
+                      0.4221816473931911])
+    tau = [-43.7198335625822, 52.610137306923995, 39.375257681964456]
+    for warm_start in (True, False):
+        alloc = HybridAllocator(B=B, W_v=W_v, u_min=u_min, u_max=u_max, compiled=compiled,
+                                warm_start=warm_start)
+        alloc.allocate([-43.71988679558449, 52.61016756704702, 39.37522784695843])
+        u = alloc.allocate(tau).u
+        ref = exact_box(np.array(tau), np.array(B), u_min, u_max, np.ones(4), np.array(W_v))
+        assert np.all(u <= u_max) and np.all(u >= u_min)
+        assert _j1(B, W_v, u, tau) <= _j1(B, W_v, ref, tau)
+
+
+def _free_values_reference(st, key, tau, inner):
+    """NumPy's answer to FaultState._free_values: lstsq for stage 1, pinv for stage 2."""
+    cols = np.array(st._cols).T                    # 3 x na, the state's normalised columns
+    w = np.array(st._w)
+    lo, hi = np.array(st.lo), np.array(st.hi)
+    k = np.array(key)
+    fixed = np.where(k > 0, hi, lo) * (k != 0)
+    c = np.asarray(tau) - cols @ fixed
+    F = np.flatnonzero(k == 0)
+    W = np.eye(3) if inner else np.array(st._W_rows)
+    BF = cols[:, F]
+    x = np.linalg.lstsq(W @ BF, W @ c, rcond=1e-12)[0]
+    target = BF @ x                                # stage 1's fitted wrench
+    sw = np.sqrt(w[F])
+    v = np.linalg.pinv(BF / sw, rcond=1e-12) @ target
+    return dict(zip(F.tolist(), (v / sw).tolist()))
+
+
+@pytest.mark.parametrize('n', [4, 6])
+@pytest.mark.parametrize('inner', [True, False])
+def test_free_values_agree_with_numpy_within_their_allowance(n, inner):
+    """_free_values (Gram-Schmidt, math.fsum) against NumPy's lstsq and pinv, every pattern.
+
+    Random layouts, fault weights and a full W_v (cond ~30); each value within the
+    allowance it returns (plus NumPy's own round-off), and the allowance no wider than
+    1e-6 (it is REL times the factorisations' conditions: ~1e-12 to 1.5e-8 here).
+    """
+    rng = np.random.default_rng(83 + n + 2 * inner)
+    B, u_min = layout(n, rng)
+    A = rng.normal(size=(3, 3))
+    W_v = A @ A.T + 0.5 * np.eye(3)
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v, fault_bounds=rng.uniform(0.3, 1.0, n))
+    st = alloc._state
+    checked = 0
+    for _ in range(6):
+        tau = tuple((rng.uniform(-1.5, 1.5, 3) * np.abs(st.B_alive).sum(axis=1)).tolist())
+        for key in st._keys:
+            if key.count(0) == 0 or st.layout.rank[st._independent(key)[1]] == 0:
+                continue
+            got = st._free_values(key, *tau, inner)
+            ref = _free_values_reference(st, key, tau, inner)
+            assert got.keys() == ref.keys()
+            for j, (x, e) in got.items():
+                assert e <= 1e-6
+                assert abs(x - ref[j]) <= e + 1e-12 * (1.0 + abs(ref[j])), (key, j)
+                checked += 1
+    assert checked > 100
+
+
+@pytest.mark.parametrize('n', [4, 6])
+def test_the_scaling_mode_on_dphi_settles_nothing(n):
+    """Scaling mode puts tau on dPhi, where every stage-1 gradient is round-off's: the rows
+    leave their signs unresolved, and a u that reproduces tau is taken (_step_inner) without
+    settling (~0.1 ms a call). Random far commands: u the reference's, and no settling.
+    """
+    rng = np.random.default_rng(89 + n)
+    B, u_min = layout(n, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min, mode='scaling')
+    settled = []
+    for st in [alloc._state]:
+        real = st._settle
+        st._settle = lambda *a, _real=real: settled.append(a) or _real(*a)
+    lo, hi = np.asarray(u_min, dtype=float), np.ones(n)
+    for _ in range(200):
+        tau = rng.normal(size=3) * 4.0 * np.abs(np.asarray(B)).sum(axis=1)
+        r = alloc.allocate(tau)
+        t = tau * max_scaling_box(tau, np.asarray(B), lo, hi)
+        ref = exact_box(t, np.asarray(B), lo, hi, np.ones(n))
+        np.testing.assert_allclose(r.u, ref, atol=1e-7)
+    assert not settled
 
 
 DEFECT_B = [[25.23219557708897, -26.6048701553039, -67.73660126458049, 53.126417569380976],

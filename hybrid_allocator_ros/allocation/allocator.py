@@ -13,7 +13,7 @@ from . import codegen
 from .closed_form import Layout
 from .geometry import attainable_volume, check_box, DEAD_BOUND, DEFAULT_B
 from .output import OutputStage
-from .solver import CUT, FaultState, RANK_CUT, TOL_GAUGE, weighting
+from .solver import FaultState, RANK_CUT, TOL_GAUGE, weighting
 
 #: Out-of-range approximations for tau outside Phi (section 3.2).
 MODES = ('least_squares', 'truncation', 'scaling')
@@ -477,8 +477,7 @@ class HybridAllocator:
                                                              self.max_iterations, self.tol,
                                                              tried)
             if inside is None:
-                inside = not st.off_range(t0, t1, t2, tn) and \
-                    _residual(st.B_rows, ua, t0, t1, t2) <= CUT * (tn + st.extent)
+                inside = not st.off_range(t0, t1, t2, tn) and st.reproduces(ua, t0, t1, t2, tn)
             region = ('outside' if not inside else
                       'pseudoinverse' if key == st.free_key else 'fixed_point')
         if self.warm_start:
@@ -489,14 +488,6 @@ class HybridAllocator:
                                                    t2)
         u = st.expand(ua) if st.dead else ua
         return AllocationResult(u, self._setpoints(*u), iterations, region, self._B_rows)
-
-
-def _residual(B_rows, ua, t0, t1, t2):
-    """Return max |B u - tau| over the alive thrusters (plain floats: this runs per call)."""
-    r = 0.0
-    for row, t in zip(B_rows, (t0, t1, t2)):
-        r = max(r, abs(sum(b * x for b, x in zip(row, ua)) - t))
-    return r
 
 
 def _check_B(B):

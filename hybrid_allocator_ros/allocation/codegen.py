@@ -102,9 +102,12 @@ def step_source(n, unclipped=False, resolved=False):
     gradient (or, tied, stage-2 multiplier) has the wrong sign is freed. Same rule as
     ``step_plain``. With ``unclipped`` (``step_in``, see ``step_in_plain``) a certified
     pattern whose u had a free thruster clipped to a bound returns None instead of u; with
-    ``resolved`` (``step_out``, see ``step_out_plain``) None whenever a saturated thruster's
-    stage-1 gradient lay within its round-off allowance (its sign unresolved: the stage-2
-    multiplier would decide) and no other test failed beyond doubt.
+    ``resolved`` (``step_out``, see ``step_out_plain``) None whenever a test lay within its
+    round-off allowance and no other test failed beyond doubt: a free thruster past its bound
+    by no more than its allowance (clipped, though the overshoot need not be round-off), or a
+    saturated thruster's nonzero stage-1 gradient (its sign unresolved: the stage-2 multiplier
+    would decide). A gradient exactly zero (a free set of rank 3 leaves no residual) is no
+    doubt.
 
     Arranged for the common call, a free thruster inside its bounds: its round-off allowance
     e >= 0 is computed only past a bound (within them no bound is exceeded by more than e),
@@ -113,7 +116,7 @@ def step_source(n, unclipped=False, resolved=False):
     """
     name = 'step_in' if unclipped else 'step_out' if resolved else 'step'
     what = ', None if u clips a free thruster' if unclipped else \
-        ', None if a gradient sign is unresolved' if resolved else ''
+        ', None if a bound or gradient test is unresolved' if resolved else ''
     lines = [f'# saturation-pattern step, {n} alive thrusters: certificate{what}, else next '
              f'pattern; coefficient j of thruster i is c[{ROW} i + j]',
              f'def {name}(t0, t1, t2, tn, key, c):',
@@ -121,17 +124,19 @@ def step_source(n, unclipped=False, resolved=False):
              '    ch = 0']
     if unclipped or resolved:
         lines.append('    cl = 0')
-    clip = ['            cl = 1'] if unclipped else []
+    clip = ['            cl = 1'] if unclipped or resolved else []
     for i in range(n):
         a = [f'c[{i * ROW + j}]' for j in range(ROW)]
         e = f'({a[4]} * tn + {a[5]})'
         m = f'{a[6]} * t0 + {a[7]} * t1 + {a[8]} * t2 + {a[9]} > {a[10]} * tn + {a[11]}'
         if resolved:
-            # Only a release beyond doubt (g > e) counts as a change; within the allowance
-            # the multiplier's release is proposed, but the sign is flagged (cl).
+            # Only a release beyond doubt counts as a change (g > e, or g exactly zero and the
+            # multiplier's); a nonzero g within the allowance flags the sign (cl), its
+            # multiplier's release still proposed.
             fixed = ['        if g > e:', f'            k{i} = 0', '            ch = 1',
-                     '        elif g >= -e:', '            cl = 1', f'            if {m}:',
-                     f'                k{i} = 0']
+                     '        elif g:', '            if g >= -e:', '                cl = 1',
+                     f'                if {m}:', f'                    k{i} = 0',
+                     f'        elif {m}:', f'            k{i} = 0', '            ch = 1']
         else:
             fixed = [f'        if g > e or g >= -e and {m}:', f'            k{i} = 0',
                      '            ch = 1']
@@ -169,7 +174,7 @@ def step_in_source(n):
 
 
 def step_out_source(n):
-    """Source of step_out: ``step`` that returns None for a certificate with a sign unresolved."""
+    """Source of step_out: ``step`` that returns None for a certificate with a test unresolved."""
     return step_source(n, resolved=True)
 
 
@@ -337,11 +342,12 @@ def step_in_plain(t0, t1, t2, tn, key, c):
 
 
 def step_out_plain(t0, t1, t2, tn, key, c):
-    """Plain form of the generated ``step_out``: ``step_plain``, or None for a sign unresolved.
+    """Plain form of the generated ``step_out``: ``step_plain``, or None for a test unresolved.
 
-    None when a saturated thruster's stage-1 gradient g lay within its round-off allowance,
-    -e <= g <= e (the stage-2 multiplier would decide), unless a free thruster lay past its
-    bound or a gradient had the wrong sign beyond doubt (then step's update).
+    None when a free thruster's closed form x lay past its bound by at most its round-off
+    allowance e (clipped), or a saturated thruster's stage-1 gradient g was nonzero within
+    it, -e <= g <= e (the stage-2 multiplier would decide), unless a free thruster lay past
+    its bound or a gradient had the wrong sign beyond doubt (then step's update).
     """
     n = len(key)
     out = step_plain(t0, t1, t2, tn, key, c)
@@ -349,10 +355,14 @@ def step_out_plain(t0, t1, t2, tn, key, c):
     r1 = C[:, 0] * t0 + C[:, 1] * t1 + C[:, 2] * t2 + C[:, 3]
     e1 = C[:, 4] * tn + C[:, 5]
     free = np.array(key) == 0
-    sure = (free & ((r1 > C[:, 13] + e1) | (r1 < C[:, 12] - e1))) | (~free & (r1 > e1))
+    r2 = C[:, 6] * t0 + C[:, 7] * t1 + C[:, 8] * t2 + C[:, 9]
+    e2 = C[:, 10] * tn + C[:, 11]
+    sure = (free & ((r1 > C[:, 13] + e1) | (r1 < C[:, 12] - e1))) | (~free & (r1 > e1)) | (
+        ~free & (r1 == 0.0) & (r2 > e2))
     if sure.any():
         return out
-    return None if (~free & (r1 >= -e1)).any() else out
+    clipped = free & ((r1 > C[:, 13]) | (r1 < C[:, 12]))
+    return None if (clipped | (~free & (r1 >= -e1) & (r1 != 0.0))).any() else out
 
 
 def pseudoinverse_plain(t0, t1, t2, tn, c):

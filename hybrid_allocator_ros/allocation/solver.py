@@ -93,14 +93,17 @@ COND_MAX = 1e5
 #: Singular values below RANK_CUT * sigma_max of their set are exact dependencies (parallel
 #: thrusters, two thrusters out): round-off of zero, not a direction.
 RANK_CUT = 1e-12
+#: At most this many patterns of least residual are evaluated again accurately in the
+#: exhaustive step (FaultState.exhaustive): the rows' round-off cannot tell them apart.
+EXHAUSTIVE_ACCURATE = 16
 #: Gauge values within this of 1 count as on the boundary of Phi (the gauge is dimensionless).
 TOL_GAUGE = 1e-12
-#: Within this of 1 (relative distance outside Phi) the certificate still uses W_v = I: there
-#: the W_v least-squares optimum and the unweighted one agree to ~TOL_NEAR times the problem's
-#: sensitivity (a fuzz measured up to 5e-4 of the bounds with W_v of condition 9.9e3 just
-#: outside a vertex), where every W_v gradient is of round-off's size (beyond it a sign the
-#: rows leave unresolved is settled: FaultState._settle).
-TOL_NEAR = 1e-9
+#: Within this of 1 (relative distance outside Phi) the certificate still uses W_v = I: the
+#: gauge's own band, no wider. Beyond it the W_v rows decide, every test they leave within
+#: their round-off settled from the residual (FaultState._settle). At 1e-9 (until r8) the
+#: W_v = I optimum served a band where it differs from W_v's by up to 5e-4 of the bounds
+#: (W_v of condition 9.9e3 just outside a vertex: test_a_free_thruster_the_rows_would_...).
+TOL_NEAR = TOL_GAUGE
 _MISSING = object()
 
 _LAYOUTS = {}
@@ -725,80 +728,118 @@ class FaultState:
         return None
 
     def _step_out(self, t0, t1, t2, tn, key, c):
-        """step_out with a sign left unresolved settled (``_settle``): u (a list) or an update."""
+        """step_out on the W_v rows, a test left unresolved settled (``_settle``)."""
         out = self._step_out_fn(t0, t1, t2, tn, key, c)
         return self._settle(t0, t1, t2, tn, key, c) if out is None else out
 
-    def _settle(self, t0, t1, t2, tn, key, c):
-        """Step ``key`` outside Phi with its stage-1 signs settled from the residual.
+    def _step_inner(self, t0, t1, t2, tn, key, c):
+        """step_out on the W_v = I rows (inside Phi or on dPhi), settled as ``_step_out``.
 
-        step_out's None: a saturated thruster's gradient g lay within the rows' round-off
-        allowance (REL kappa^2 of the terms, for the closed form), where the stage-2
-        multiplier would decide, though g is not zero: near dPhi every gradient is of the
-        residual's size, and with an ill-conditioned W_v or B a pattern whose gradient has
-        the wrong sign passed there, far from the optimum in u, and the optimum's own failed
-        (test_just_beyond_the_near_band_..., test_a_sign_the_rows_leave_...). ``_signs``
-        recomputes every saturated thruster's sign accurately; the step rule (``step``) then
-        runs on rows whose gradients are those signs, exact (+1 wrong, -1 right, 0 tied: the
-        multiplier decides): u (a list) or the update (a tuple).
+        Unless step's u reproduces tau (``reproduces``): inside Phi the optimum leaves no
+        residual, so a pattern whose u leaves none either (to round-off) passed its stage-1
+        test, and what the rows left unresolved cost u no more than round-off. That is the
+        common case on dPhi (the scaling mode puts tau there), where every gradient is
+        round-off's, and costs ~2 us where settling costs ~0.1 ms. step's update (the
+        multipliers deciding the signs) is taken as it is: only a certificate is answered
+        for, and an update that the residual would not have made costs steps, not the u.
+        """
+        out = self._step_out_fn(t0, t1, t2, tn, key, c)
+        if out is not None:
+            return out
+        out = self._step_fn(t0, t1, t2, tn, key, c)
+        if out.__class__ is tuple or self.reproduces(out, t0, t1, t2, tn):
+            return out
+        return self._settle(t0, t1, t2, tn, key, c, True)
+
+    def _settle(self, t0, t1, t2, tn, key, c, inner=False):
+        """Step ``key`` with the tests its rows left unresolved settled from the residual.
+
+        step_out's None: a test lay within the rows' round-off allowance (REL kappa^2 of the
+        terms, for the closed form). Two kinds, each far from round-off in the answer:
+        - A saturated thruster's gradient g, not zero: the stage-2 multiplier would decide.
+          Near dPhi every gradient is of the residual's size, and with an ill-conditioned W_v
+          or B a pattern whose gradient has the wrong sign passed there, far from the optimum
+          in u, and the optimum's own failed (test_just_beyond_the_near_band_...,
+          test_a_sign_the_rows_leave_...). ``_signs`` recomputes every saturated thruster's
+          sign accurately.
+        - A free thruster past its bound by no more than its allowance, which the rows would
+          clip: the others then stay where that thruster's overshoot put them, and u misses
+          the optimum's residual (test_a_free_thruster_the_rows_would_clip_...).
+          ``_free_values`` recomputes the free thrusters accurately.
+        The step rule (``step``) then runs on rows whose gradients are those signs (+1 wrong,
+        -1 right, 0 tied: the multiplier decides) and whose free thrusters are those values,
+        each with its own allowance: u (a list) or the update (a tuple). ``inner``: the
+        W_v = I rows (inside Phi), else those of W_v.
         """
         rows = list(c)
-        for i, sign in self._signs(key, t0, t1, t2).items():
+        for i, sign in self._signs(key, t0, t1, t2, inner).items():
             rows[ROW * i:ROW * i + 6] = (0.0, 0.0, 0.0, float(sign), 0.0, 0.0)
+        lo, hi = self.lo, self.hi
+        for j, k in enumerate(key):
+            if k == 0:
+                o = ROW * j
+                v = c[o] * t0 + c[o + 1] * t1 + c[o + 2] * t2 + c[o + 3]
+                if v > hi[j] or v < lo[j]:
+                    for f, (x, e) in self._free_values(key, t0, t1, t2, inner).items():
+                        rows[ROW * f:ROW * f + 6] = (0.0, 0.0, 0.0, x, 0.0, e)
+                    break
         return self._step_fn(t0, t1, t2, tn, key, tuple(rows))
 
-    def _signs(self, key, t0, t1, t2):
-        """Return {i: sign} of the signed W_v stage-1 gradient of ``key``'s saturated thrusters.
+    def _residual_parts(self, key, t0, t1, t2, inner):
+        """Return what _signs and _free_values share: (free, mask, c, mag, W, kappa).
 
-        +1 the wrong sign (thruster i is to be freed), -1 the right one, 0 exactly zero.
-
-        Not from the pattern's rows (a linear map whose coefficients carry REL kappa^2 of
-        their terms) but from the residual itself: c = tau - sum of the saturated columns at
-        their bounds (math.fsum), r = W_v c less its projection on W_v B_F (B_F: the free
-        columns ``Layout`` counts independent, ``_independent``) by modified Gram-Schmidt,
-        twice; the gradient of thruster i is -(W_v b_i) . r, signed k_i, and exactly zero
-        for a b_i in B_F's span (Layout's rank, the rows' own judgement of dependence). Its
-        round-off is ~ eps kappa |W_v b_i| |W_v| |c| (kappa = cond W_v * cond B_F, as the
-        rows'), so a sign counts beyond REL kappa times that; one within it is decided by
-        ``_exact_gradients``. A free set of rank 3 leaves no residual: all zero.
+        c = tau less the saturated columns at their bounds (math.fsum), mag its terms' size,
+        W the rows' metric (I inside Phi, else W_v), kappa its condition times that of the
+        independent free columns ``free`` (``_independent``; their global ``mask``).
         """
-        al = self.alive
-        rank = self.layout.rank
+        cols, lo, hi = self._cols, self.lo, self.hi
         free, mask = self._independent(key)
-        if len(free) == 3:
-            return {i: 0 for i, k in enumerate(key) if k}
-        cols, W, lo, hi = self._cols, self._W_rows, self.lo, self.hi
         fixed = [(i, hi[i] if k > 0 else lo[i]) for i, k in enumerate(key) if k]
         tau = (t0, t1, t2)
         c = [math.fsum([tau[r]] + [-cols[i][r] * v for i, v in fixed]) for r in range(3)]
         mag = math.sqrt(sum((abs(tau[r]) + sum(abs(cols[i][r] * v) for i, v in fixed)) ** 2
                             for r in range(3)))
+        W = IDENTITY if inner else self._W_rows
+        kappa = (self.layout.cond[mask] if free else 1.0) * (1.0 if inner else self._wv_cond)
+        return free, mask, c, mag, W, max(1.0, kappa)
+
+    def _signs(self, key, t0, t1, t2, inner=False):
+        """Return {i: sign} of the signed stage-1 gradient of ``key``'s saturated thrusters.
+
+        +1 the wrong sign (thruster i is to be freed), -1 the right one, 0 exactly zero.
+
+        Not from the pattern's rows (a linear map whose coefficients carry REL kappa^2 of
+        their terms) but from the residual itself: r = W c less its projection on W B_F
+        (``_residual_parts``) by modified Gram-Schmidt, twice; the gradient of thruster i is
+        -(W b_i) . r, signed k_i, and exactly zero for a b_i in B_F's span (Layout's rank,
+        the rows' own judgement of dependence). Its round-off is ~ eps kappa |W b_i| |W| |c|,
+        so a sign counts beyond REL kappa times that. One within it: outside Phi decided by
+        ``_exact_gradients``; inside (``inner``) it is zero, since there the optimum leaves
+        no residual and one of round-off's size is none. A free set of rank 3 leaves no
+        residual: all zero.
+        """
+        al = self.alive
+        rank = self.layout.rank
+        free, mask, c, mag, W, kappa = self._residual_parts(key, t0, t1, t2, inner)
+        if len(free) == 3:
+            return {i: 0 for i, k in enumerate(key) if k}
+        cols = self._cols
         Wc = [math.fsum([W[r][k] * c[k] for k in range(3)]) for r in range(3)]
         A = [[math.fsum([W[r][k] * col[k] for k in range(3)]) for r in range(3)]
              for col in cols]
-        basis = []
-        for j in free:
-            v = A[j]
-            for _ in range(2):
-                for q in basis:
-                    d = q[0] * v[0] + q[1] * v[1] + q[2] * v[2]
-                    v = [v[0] - d * q[0], v[1] - d * q[1], v[2] - d * q[2]]
-            nv = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-            if nv > 0.0:
-                basis.append([v[0] / nv, v[1] / nv, v[2] / nv])
+        basis = _gram_schmidt([A[j] for j in free])[0]
         r = Wc
         for _ in range(2):
             for q in basis:
                 d = q[0] * r[0] + q[1] * r[1] + q[2] * r[2]
                 r = [r[0] - d * q[0], r[1] - d * q[1], r[2] - d * q[2]]
-        kappa = max(1.0, (self.layout.cond[mask] if free else 1.0) * self._wv_cond)
         scale = REL * kappa * math.sqrt(sum(x * x for row in W for x in row)) * mag
         signs, unresolved = {}, False
         for i, k in enumerate(key):
             if k:
                 if rank[mask | 1 << al[i]] == len(free):
                     # b_i in the free columns' span (to RANK_CUT, as Layout counts ranks): the
-                    # residual is W_v-orthogonal to it, so g is exactly zero; the rationals on
+                    # residual is W-orthogonal to it, so g is exactly zero; the rationals on
                     # columns parallel only to round-off would give it a sign of ~1e-18.
                     signs[i] = 0
                     continue
@@ -807,12 +848,56 @@ class FaultState:
                 e = scale * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
                 signs[i] = 1 if g > e else -1 if g < -e else 0
                 unresolved |= not signs[i]
-        if unresolved:
+        if unresolved and not inner:
             exact = self._exact_gradients(key, t0, t1, t2)
             for i, sign in signs.items():
                 if not sign and i in exact:
                     signs[i] = (exact[i] > 0) - (exact[i] < 0)
         return signs
+
+    def _free_values(self, key, t0, t1, t2, inner=False):
+        """Return {j: (u_j, e_j)}: ``key``'s free thrusters, accurately, and their round-off.
+
+        The pattern's closed form, not from its rows (REL kappa^2) but by Gram-Schmidt
+        (twice) on the residual's parts (``_residual_parts``): stage 1 the W least squares of
+        c on the independent free columns B_I (x = R^-1 Q^T W c, Q R = W B_I), stage 2 the
+        least sum w_j u_j^2 among the free u that give B_I x: with v = w^1/2 u, the
+        projection of that particular u (x on B_I, zero elsewhere) onto the row space of
+        B_F w^-1/2. The round-off e_j ~ REL kappa |v| / w_j^1/2 (kappa also counting the
+        weights' spread), within which the step rule takes a value past its bound as at it.
+        """
+        free, mask, c, mag, W, kappa = self._residual_parts(key, t0, t1, t2, inner)
+        F = [j for j, k in enumerate(key) if k == 0]
+        if not free:
+            return {j: (0.0, 0.0) for j in F}
+        cols, w = self._cols, self._w
+        if len(free) == 3:
+            W = IDENTITY                # B_I x = c exactly: no least squares, W plays no part
+        Wc = [math.fsum([W[r][k] * c[k] for k in range(3)]) for r in range(3)]
+        A = [[math.fsum([W[r][k] * cols[j][k] for k in range(3)]) for r in range(3)]
+             for j in free]
+        Q, R = _gram_schmidt(A)
+        y = [math.fsum([q[0] * Wc[0], q[1] * Wc[1], q[2] * Wc[2]]) for q in Q]
+        x = [0.0] * len(free)
+        for a in reversed(range(len(free))):
+            x[a] = (y[a] - math.fsum([R[a][b] * x[b] for b in range(a + 1, len(free))])) \
+                / R[a][a]
+        sw = {j: math.sqrt(w[j]) for j in F}
+        vp = dict.fromkeys(F, 0.0)
+        for j, xj in zip(free, x):
+            vp[j] = sw[j] * xj
+        rows = [[cols[j][r] / sw[j] for j in F] for r in range(3)]
+        Z, R2 = _gram_schmidt(rows, len(free), pivot=True)
+        v = [0.0] * len(F)
+        for z in Z:
+            d = math.fsum([z[a] * vp[j] for a, j in enumerate(F)])
+            v = [v[a] + d * z[a] for a in range(len(F))]
+        vn = math.sqrt(sum(x * x for x in vp.values()))
+        # The two factorisations' own conditions (of W B_I and of B_F w^-1/2, from R), each
+        # bounding its relative error: sharper than the product bound the rows carry.
+        spread = math.sqrt(max(w[j] for j in F) / min(w[j] for j in F))
+        e = REL * (_cond_tri(R) * spread + _cond_tri(R2)) * vn
+        return {j: (v[a] / sw[j], e / sw[j]) for a, j in enumerate(F)}
 
     def _independent(self, key):
         """Return (free thrusters of ``key`` with independent columns, their global mask).
@@ -866,6 +951,13 @@ class FaultState:
     def step(self, key, t0, t1, t2, tn, inside=True):
         """Certify pattern ``key``: its u (a list) if optimal, else the next pattern (a tuple)."""
         return self._step_fn(t0, t1, t2, tn, key, self.coefficients(key, inside))
+
+    def reproduces(self, ua, t0, t1, t2, tn):
+        """Return True when B u = tau to round-off: max |B u - tau| <= CUT (tn + extent)."""
+        r = 0.0
+        for row, t in zip(self.B_rows, (t0, t1, t2)):
+            r = max(r, abs(sum(b * x for b, x in zip(row, ua)) - t))
+        return r <= CUT * (tn + self.extent)
 
     def off_range(self, t0, t1, t2, tn):
         """Return True when tau is off range(B) (B lost rank), beyond round-off."""
@@ -923,7 +1015,7 @@ class FaultState:
         # ~TOL_NEAR: certify with W_v = I, which a weakly weighted direction cannot fool.
         inner = inside is True or near
         patterns = self._patterns_in if inner else self._patterns_out
-        step = self._step_fn if inner else self._step_out
+        step = self._step_inner if inner else self._step_out
         # The first seed's first step on its own: it certifies in most calls, and then none of
         # the chain bookkeeping below is needed.
         first = warm[1] if warm is not None else (self.facet_keys[f] if inside is False
@@ -970,10 +1062,11 @@ class FaultState:
             # Inside, a certified u must also be the closed form itself, no free thruster
             # clipped (step_in returns None otherwise): a certificate lets a free thruster past
             # its bound by its round-off allowance, which with a spanning free set can be a tau
-            # outside Phi by more than TOL_NEAR. Unclipped, u is in the box and B u = tau to the
-            # closed form's round-off (kappa <= PY_COND_MAX, or the SVD batch's kappa <=
-            # COND_MAX: well below TOL_NEAR), which puts tau in Phi. Such a call goes the full
-            # path.
+            # outside Phi by as much. Unclipped, u is in the box and B u = tau to the closed
+            # form's residual round-off, which puts tau in Phi to that round-off (not to
+            # TOL_NEAR: a tau outside by less than the residual's round-off, ~eps kappa of
+            # tau's terms, is allocated as inside, where W_v plays no part). Such a call goes
+            # the full path.
             step_in = self._step_in_fn
             c = warm[4] or patterns.get(key) or self.coefficients(key, True)
             out = step_in(t0, t1, t2, tn, key, c)
@@ -1220,7 +1313,7 @@ class FaultState:
         seed = self.facet_keys[f] if inside is False else ukey
         patterns = self._patterns_in if inner else self._patterns_out
         coefficients = self.coefficients
-        step = self._step_fn if inner else self._step_out
+        step = self._step_inner if inner else self._step_out
         # visited: pattern -> the update it proposed (the first seed's first step, or
         # warm_step's search). A chain that reaches a pattern another chain stopped at follows
         # that chain's proposals for free (so a chain cut short by PDAS_STEPS is continued),
@@ -1288,7 +1381,7 @@ class FaultState:
         while key not in cycle and key in visited:
             cycle.append(key)
             key = visited[key]
-        step = self._step_fn if inner else self._step_out
+        step = self._step_inner if inner else self._step_out
         for key in cycle:
             nxt = visited[key]
             for j, (a, b) in enumerate(zip(key, nxt)):
@@ -1335,14 +1428,116 @@ class FaultState:
             free = self._keys_arr == 0
             ok = ~(free & ((X > C[..., 13] + slack) | (X < C[..., 12] - slack)))
             cand = np.flatnonzero(ok.all(axis=1))
-        best = res[cand].min()
-        cand = cand[res[cand] <= best + CUT * (tn + self.extent)]
-        k = int(cand[np.argmin(cost[cand])])
-        return U[k].tolist(), self._keys[k]
+        # The rows' u carries up to its allowance per free thruster (REL kappa^2: ~1e-6 of
+        # the bounds in an ill-conditioned set), and so its residual up to |W| sum |b_j| e_j:
+        # every pattern that close to the least residual is evaluated again accurately
+        # (_free_values), at most EXHAUSTIVE_ACCURATE of them, and judged by that u.
+        slack = np.where(self._keys_arr == 0, C[..., 4] * tn + C[..., 5], 0.0)
+        spread = np.linalg.norm(W, 2) * slack @ np.linalg.norm(self.B_alive, axis=0)
+        i0 = cand[np.argmin(res[cand])]
+        near = cand[res[cand] <= res[i0] + spread[i0] + spread[cand]]
+        near = near[np.argsort(res[near], kind='stable')][:EXHAUSTIVE_ACCURATE]
+        best = []
+        for k in near.tolist():
+            key = self._keys[k]
+            got = self._accurate_u(key, t0, t1, t2, tn, inside)
+            if got is not None:
+                u, err = got
+                best.append((self._residual(u, t0, t1, t2, inside), err, cost_of(u, self._w),
+                             k, u))
+        if not best:
+            best = [(res[k], CUT * (tn + self.extent), cost[k], k, U[k].tolist())
+                    for k in near.tolist()]
+        # Ties: residuals within both patterns' round-off (the accurate u's, not the rows').
+        least = min(best)
+        tied = [b for b in best if b[0] <= least[0] + least[1] + b[1]]
+        k, u = min(tied, key=lambda b: (b[2], b[3]))[3:]
+        return u, self._keys[k]
+
+    def _accurate_u(self, key, t0, t1, t2, tn, inner):
+        """Return (u, err): pattern ``key``'s u from ``_free_values``, clipped, and err.
+
+        err bounds the round-off of u's residual |W (B u - tau)| (W's Frobenius norm times
+        sum |b_j| e_j over the free thrusters, plus REL of tau's and Phi's size). None when
+        a free thruster lies past its bound by more than its round-off e_j: the pattern is
+        then not feasible.
+        """
+        u = [self.hi[i] if k > 0 else self.lo[i] for i, k in enumerate(key)]
+        W = IDENTITY if inner else self._W_rows
+        wn = math.sqrt(sum(x * x for row in W for x in row))
+        err = REL * (tn + self.extent)
+        for j, (x, e) in self._free_values(key, t0, t1, t2, inner).items():
+            if x > self.hi[j] + e or x < self.lo[j] - e:
+                return None
+            u[j] = min(max(x, self.lo[j]), self.hi[j])
+            err += e * math.sqrt(sum(b * b for b in self._cols[j]))
+        return u, wn * err
+
+    def _residual(self, u, t0, t1, t2, inner):
+        """Return |W (B u - tau)| (math.fsum), W = I inside Phi (``inner``), else W_v."""
+        cols = self._cols
+        tau = (t0, t1, t2)
+        r = [math.fsum([-tau[k]] + [c[k] * x for c, x in zip(cols, u)]) for k in range(3)]
+        W = IDENTITY if inner else self._W_rows
+        return math.sqrt(sum(math.fsum([W[a][k] * r[k] for k in range(3)]) ** 2
+                             for a in range(3)))
 
 
 #: warm_step's answer after a jump of tau (FaultState._jumped): the full path, warm start dropped.
 _JUMPED = (None, None, 'jump', None, None)
+
+
+def _gram_schmidt(vectors, rank=None, pivot=False):
+    """Return (Q, R): ``vectors`` orthonormalised by modified Gram-Schmidt, twice.
+
+    R[a][b] = q_a . vectors[b] (upper triangular, in the order taken). With ``pivot`` the
+    ``rank`` vectors of largest remaining norm are taken, the others (dependent) left out.
+    """
+    left = [list(v) for v in vectors]
+    rank = len(left) if rank is None else rank
+    Q, R = [], []
+    order = list(range(len(left)))
+    for a in range(rank):
+        if pivot:
+            best = max(order[a:], key=lambda b: sum(x * x for x in left[b]))
+            p = order.index(best)
+            order[a], order[p] = order[p], order[a]
+        v = left[order[a]]
+        coef = [0.0] * len(Q)
+        for _ in range(2):
+            for k, q in enumerate(Q):
+                d = math.fsum([x * y for x, y in zip(q, v)])
+                coef[k] += d
+                v = [x - d * y for x, y in zip(v, q)]
+        nv = math.sqrt(sum(x * x for x in v))
+        q = [x / nv for x in v] if nv > 0.0 else [0.0] * len(v)
+        for k in range(len(Q)):
+            R[k].append(coef[k])
+        Q.append(q)
+        R.append([0.0] * a + [nv])
+        if pivot:
+            for b in order[a + 1:]:
+                for _ in range(2):
+                    d = math.fsum([x * y for x, y in zip(q, left[b])])
+                    left[b] = [x - d * y for x, y in zip(left[b], q)]
+    return Q, R
+
+
+def cost_of(u, w):
+    """Return stage 2's cost sum w_i u_i^2 (math.fsum)."""
+    return math.fsum([wi * x * x for wi, x in zip(w, u)])
+
+
+def _cond_tri(R):
+    """Return |R|_F |R^-1|_F of an upper-triangular R (a bound, within sqrt(n) x, on cond)."""
+    n = len(R)
+    inv = [[0.0] * n for _ in range(n)]
+    for c in range(n):
+        for a in reversed(range(c + 1)):
+            x = (1.0 if a == c else 0.0) - sum(R[a][b] * inv[b][c] for b in range(a + 1, c + 1))
+            inv[a][c] = x / R[a][a] if R[a][a] else math.inf
+    fro = math.sqrt(sum(x * x for row in R for x in row[:n]))
+    return fro * math.sqrt(sum(x * x for row in inv for x in row))
 
 
 def _successors(key, out, c=None, t0=0.0, t1=0.0, t2=0.0):
