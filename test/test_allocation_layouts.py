@@ -1020,6 +1020,42 @@ def test_asymmetric_bounds_a_clipped_free_thruster_outside_is_settled(compiled):
         assert _j1(B, W_v, u, tau) <= _j1(B, W_v, ref, tau)
 
 
+@pytest.mark.parametrize('compiled', [True, False])
+def test_the_exhaustive_step_breaks_a_residual_tie_by_the_stage_1_signs(compiled):
+    """A targeted fuzz (r8, case 5120): tau 1e-9 outside an edge, W_v cond 5e3, n = 6, cold.
+
+    The chains cycle (20 iterations) and the exhaustive step decides. Two patterns' accurate
+    residuals, 6e-13 and 4.9e-11, lie within each other's round-off bound (the free values'
+    allowance, 1e-10 for the second), so cost decided, for the second: u 1.8e-6 of the bounds
+    from the optimum. Its stage-1 signs are wrong (exact: rational arithmetic) and the
+    first's right: a tied pattern with a wrong sign is no longer taken.
+    """
+    B = [[21.344536744861244, 171.8966280890565, -66.97356795355299, -34.37420797893793,
+          30.180579872702513, 37.368382832664196],
+         [-34.43297737300981, 64.2980042553685, -146.36295049836224, 69.03447483321754,
+          -22.588788448492892, -73.51494321262707],
+         [10.17289044633203, -64.13156441070645, -140.4580121682637, -13.303841768228251,
+          -22.34495769206748, 48.191990012755205]]
+    W_v = [[0.22387904421961066, -0.18143513555562266, -0.178749057682695],
+           [-0.18143513555562268, 0.2346738469505206, 0.11243135283698724],
+           [-0.178749057682695, 0.11243135283698724, 0.154966090780027]]
+    s = np.array([0.7432958334967932, 1.0, 1.0, 0.9531144755947383, 1.0, 1.0])
+    u_min = np.array([-0.3321316184341736, -0.9767592963165896, -0.48274892505136285,
+                      -0.6694761786044275, -0.5724540326362411, -0.6422955618430306])
+    u_max = np.array([0.6650782852830416, 0.9204230964384896, 0.6087164962093592,
+                      0.9428235730034473, 0.7010528278857042, 0.8107437381391511])
+    taus = [[218.4972144712514, 57.35370084133857, 67.36373142448485],
+            [218.49215066272137, 57.36436676586843, 67.36175437862784],
+            [218.48686857306038, 57.374975393441325, 67.35971003565813]]
+    alloc = HybridAllocator(B=B, W_v=W_v, fault_bounds=s, u_min=u_min, u_max=u_max,
+                            warm_start=False, compiled=compiled)
+    for tau in taus[:2]:
+        alloc.allocate(tau)
+    r = alloc.allocate(taus[2])
+    ref = exact_box(np.array(taus[2]), np.array(B), s * u_min, s * u_max, s, np.array(W_v))
+    np.testing.assert_allclose(r.u, ref, atol=1e-8 * float(np.max(s * (u_max - u_min))))
+
+
 def _free_values_reference(st, key, tau, inner):
     """NumPy's answer to FaultState._free_values: lstsq for stage 1, pinv for stage 2."""
     cols = np.array(st._cols).T                    # 3 x na, the state's normalised columns

@@ -1449,8 +1449,14 @@ class FaultState:
             best = [(res[k], CUT * (tn + self.extent), cost[k], k, U[k].tolist())
                     for k in near.tolist()]
         # Ties: residuals within both patterns' round-off (the accurate u's, not the rows').
+        # A tied pattern with a stage-1 sign wrong (_signs: exact where the floats cannot
+        # tell, ~2 ms each, this step being rare) lowers its residual by freeing that
+        # thruster: it is not the optimum (r8 fuzz case 5120, 1.8e-6 of the bounds off).
         least = min(best)
         tied = [b for b in best if b[0] <= least[0] + least[1] + b[1]]
+        if len(tied) > 1:
+            tied = [b for b in tied if 1 not in self._signs(
+                self._keys[b[3]], t0, t1, t2, inside).values()] or tied
         k, u = min(tied, key=lambda b: (b[2], b[3]))[3:]
         return u, self._keys[k]
 
