@@ -930,8 +930,9 @@ def test_a_free_thruster_the_rows_would_clip_is_settled_from_the_residual(compil
     optimum's (thruster 4 saturated, a cold start's answer) 1e-13, and u was 5.2e-4 of the
     bounds away. Now a clip within the allowance is left unresolved by step_out and the
     free thrusters are computed again accurately (``FaultState._free_values``, allowance
-    1e-12 here). The independent reference misses this one itself (J1 2.1e-9, its stage 1
-    stops short), so the test holds u to the cold start and J1 to below the reference's.
+    1e-12 here). The independent reference can miss this one itself (J1 2.1e-9 on one CPU,
+    8e-14 on another: its stage 1 can stop short), so the test holds u to the cold start and
+    J1 to round-off of tau's size, and to no worse than the reference's beyond that.
     """
     B = [[-59.95466407176941, -118.89270883645544, -40.125527406229054, -34.63895722870634,
           11.192781084243663],
@@ -955,7 +956,8 @@ def test_a_free_thruster_the_rows_would_clip_is_settled_from_the_residual(compil
     ref = exact_box(np.array(taus[2]), np.array(B), -s, s, s, np.array(W_v))
     assert np.all(np.abs(u) <= s)
     np.testing.assert_allclose(u, cold, atol=1e-9)
-    assert _j1(B, W_v, u, taus[2]) < 1e-3 * _j1(B, W_v, ref, taus[2])
+    assert _j1(B, W_v, u, taus[2]) < 1e-11
+    assert _j1(B, W_v, u, taus[2]) <= _j1(B, W_v, ref, taus[2]) + 1e-12
 
 
 @pytest.mark.parametrize('compiled', [True, False])
@@ -997,7 +999,7 @@ def test_asymmetric_bounds_a_clipped_free_thruster_outside_is_settled(compiled):
     W_v cond 5e3. The optimum frees thrusters 0, 2 and 3; the rows put 0 past its bound
     within their allowance (1.6e-7 of it) and clipped it: J1 2.9e-7, where the optimum's is
     round-off (3e-13: tau is within that of Phi in W_v's metric). The reference's stage 1
-    stops at 1.9e-10; u must do at least as well.
+    can stop short (1.9e-10 on one CPU); u must do at least as well, to round-off.
     """
     B = [[53.957962181136985, 150.61790722953646, 17.99981221223597, -51.637482792891355],
          [-39.51608396051081, -52.76468119076219, 155.45251850793068, 29.353155264897325],
@@ -1017,7 +1019,8 @@ def test_asymmetric_bounds_a_clipped_free_thruster_outside_is_settled(compiled):
         u = alloc.allocate(tau).u
         ref = exact_box(np.array(tau), np.array(B), u_min, u_max, np.ones(4), np.array(W_v))
         assert np.all(u <= u_max) and np.all(u >= u_min)
-        assert _j1(B, W_v, u, tau) <= _j1(B, W_v, ref, tau)
+        assert _j1(B, W_v, u, tau) < 1e-11
+        assert _j1(B, W_v, u, tau) <= _j1(B, W_v, ref, tau) + 1e-12
 
 
 @pytest.mark.parametrize('compiled', [True, False])
