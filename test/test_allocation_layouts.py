@@ -1060,7 +1060,7 @@ def test_the_exhaustive_step_breaks_a_residual_tie_by_the_stage_1_signs(compiled
 
 
 def _free_values_reference(st, key, tau, inner):
-    """NumPy's answer to FaultState._free_values: lstsq for stage 1, pinv for stage 2."""
+    """Return NumPy's answer to FaultState._free_values: lstsq for stage 1, pinv for stage 2."""
     cols = np.array(st._cols).T                    # 3 x na, the state's normalised columns
     w = np.array(st._w)
     lo, hi = np.array(st.lo), np.array(st.hi)
@@ -1110,17 +1110,19 @@ def test_free_values_agree_with_numpy_within_their_allowance(n, inner):
 
 @pytest.mark.parametrize('n', [4, 6])
 def test_the_scaling_mode_on_dphi_settles_nothing(n):
-    """Scaling mode puts tau on dPhi, where every stage-1 gradient is round-off's: the rows
-    leave their signs unresolved, and a u that reproduces tau is taken (_step_inner) without
-    settling (~0.1 ms a call). Random far commands: u the reference's, and no settling.
+    """The scaling mode puts tau on dPhi, and a u that reproduces tau is taken unsettled.
+
+    There every stage-1 gradient is round-off's: the rows leave their signs unresolved, and
+    _step_inner takes a u that reproduces tau without settling (~0.1 ms a call). Random far
+    commands: u the reference's, and no settling.
     """
     rng = np.random.default_rng(89 + n)
     B, u_min = layout(n, rng)
     alloc = HybridAllocator(B=B, u_min=u_min, mode='scaling')
     settled = []
-    for st in [alloc._state]:
-        real = st._settle
-        st._settle = lambda *a, _real=real: settled.append(a) or _real(*a)
+    for state in [alloc._state]:
+        real = state._settle
+        state._settle = lambda *a, _real=real: settled.append(a) or _real(*a)
     lo, hi = np.asarray(u_min, dtype=float), np.ones(n)
     for _ in range(200):
         tau = rng.normal(size=3) * 4.0 * np.abs(np.asarray(B)).sum(axis=1)
