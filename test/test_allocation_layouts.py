@@ -1108,6 +1108,43 @@ def test_free_values_agree_with_numpy_within_their_allowance(n, inner):
     assert checked > 100
 
 
+@pytest.mark.parametrize('compiled', [True, False])
+def test_inside_phi_a_clip_within_the_free_values_allowance_keeps_no_residual(compiled):
+    """A review fuzz (r8-review): tau at dPhi, a column 1e-3 of the others, diagonal W_v.
+
+    Cold start. The pattern (0, 0, 0, 1, -1) frees a set of condition 7e4; its closed form
+    puts thruster 1 past its lower bound by 3.4e-10 (rationals), within the allowance
+    ``_free_values`` gives it (8.6e-10, ~100 times its actual error), so the settled step
+    clipped it and certified: thruster 0 stayed where 1's overshoot put it, 4e-8 from the
+    optimum, and tau was left a residual |W_v (B u - tau)| of 9.2e-8 (the reference's:
+    9.6e-11). Now the pattern with thruster 1 saturated is judged by its residual too
+    (``FaultState._unclipped``): 1.0e-10. u is then 6e-9 from the reference: tau is ~1e-10
+    outside dPhi, in the gauge's band, where the W_v = I rows serve it (README, "The band of
+    dPhi").
+    """
+    B = [[-0.14999106337471405, 52.680854316368425, -43.34344664893377, -101.81636299074901,
+          -46.47117227065244],
+         [0.07202474974471192, 113.8583545981237, -68.55742880615274, -85.31842629509708,
+          -75.95555955959964],
+         [0.05736024489762404, -1.9460805747337941, 4.800730172320472, 64.07604235929676,
+          -30.29328134859531]]
+    W_v = np.diag([1.8676554027585197, 2.1919620385364063, 2.2480784199730177])
+    u_min = np.array([-0.3024185357945488, -0.5944859619772564, -0.543687328481757,
+                      -0.8247622782790072, -0.8329420007754125])
+    u_max = np.array([0.891929618850166, 0.43852830370703927, 0.7699160747051486,
+                      0.9598892147498684, 0.5440437854034562])
+    s = np.array([0.5040668397534923, 0.4106111683256991, 0.5783916713962093,
+                  0.5156586025880938, 0.8495288791659144])
+    tau = np.array([-48.98667350915095, -45.71475013204681, 55.68911491011694])
+    alloc = HybridAllocator(B=B, W_v=W_v, fault_bounds=s, u_min=u_min, u_max=u_max,
+                            warm_start=False, compiled=compiled)
+    u = alloc.allocate(tau).u
+    ref = exact_box(tau, np.array(B), s * u_min, s * u_max, s, W_v)
+    assert _j1(B, W_v, ref, tau) < 1e-9
+    assert _j1(B, W_v, u, tau) < 1e-9
+    np.testing.assert_allclose(u, ref, atol=2e-8)
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_the_scaling_mode_on_dphi_settles_nothing(n):
     """The scaling mode puts tau on dPhi, and a u that reproduces tau is taken unsettled.

@@ -775,15 +775,48 @@ class FaultState:
         for i, sign in self._signs(key, t0, t1, t2, inner).items():
             rows[ROW * i:ROW * i + 6] = (0.0, 0.0, 0.0, float(sign), 0.0, 0.0)
         lo, hi = self.lo, self.hi
+        values = {}
         for j, k in enumerate(key):
             if k == 0:
                 o = ROW * j
                 v = c[o] * t0 + c[o + 1] * t1 + c[o + 2] * t2 + c[o + 3]
                 if v > hi[j] or v < lo[j]:
-                    for f, (x, e) in self._free_values(key, t0, t1, t2, inner).items():
+                    values = self._free_values(key, t0, t1, t2, inner)
+                    for f, (x, e) in values.items():
                         rows[ROW * f:ROW * f + 6] = (0.0, 0.0, 0.0, x, 0.0, e)
                     break
-        return self._step_fn(t0, t1, t2, tn, key, tuple(rows))
+        out = self._step_fn(t0, t1, t2, tn, key, tuple(rows))
+        if out.__class__ is list and values:
+            return self._unclipped(key, values, out, t0, t1, t2, tn, inner)
+        return out
+
+    def _unclipped(self, key, values, u, t0, t1, t2, tn, inner):
+        """Return u, or the pattern with ``key``'s clipped thrusters saturated if it does better.
+
+        ``values`` (``_free_values``) certified ``key``'s u with a free thruster past its bound
+        within its round-off e_j, clipped. Its allowance can be far above its actual error
+        (~100 times, r8 review: a free set of condition 7e4): the thruster may truly be past
+        its bound, and clipping it leaves the others where its overshoot put them, a residual
+        of |b_j| times the overshoot (test_inside_phi_a_clip_within_...). The pattern with it
+        saturated (``_accurate_u``) is then judged by the residual each u has (``_residual``,
+        accurate for the u returned): the saturated one is taken when it does better than
+        that residual's own round-off, a tie left to the certified u (stage 2's optimum).
+        """
+        lo, hi = self.lo, self.hi
+        alt = list(key)
+        for j, (x, _) in values.items():
+            if x > hi[j] or x < lo[j]:
+                alt[j] = 1 if x > hi[j] else -1
+        if alt == list(key):
+            return u
+        got = self._accurate_u(tuple(alt), t0, t1, t2, tn, inner)
+        if got is None:
+            return u
+        W = IDENTITY if inner else self._W_rows
+        tie = REL * (tn + self.extent) * math.sqrt(sum(x * x for row in W for x in row))
+        if self._residual(got[0], t0, t1, t2, inner) + tie < self._residual(u, t0, t1, t2, inner):
+            return got[0]
+        return u
 
     def _residual_parts(self, key, t0, t1, t2, inner):
         """Return what _signs and _free_values share: (free, mask, c, mag, W, kappa).
