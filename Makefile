@@ -10,7 +10,7 @@ export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export MPLBACKEND := Agg
 
-.PHONY: setup test test-kernels demo bench bench-allocation bench-node bench-replay bench-suite clean
+.PHONY: setup test test-kernels fuzz demo bench bench-allocation bench-node bench-replay bench-suite clean
 
 # The golden tests again under other OpenBLAS kernels than the machine's own: the float tuning
 # topics differ in the last bit between kernels, and a golden must hold on any CPU
@@ -36,6 +36,12 @@ test-kernels:
 	  echo "golden tests with OPENBLAS_CORETYPE=$$kernel"; \
 	  OPENBLAS_CORETYPE=$$kernel $(BIN)/python -m pytest -q $(GOLDEN_TESTS) || exit 1; \
 	done
+
+# The core against the independent reference at dPhi (test/fuzz_exactness.py: what it draws,
+# its exit codes). SEEDS="FIRST LAST"; 20,000 seeds take about 6 minutes.
+SEEDS ?= 0 5000
+fuzz: setup
+	$(BIN)/python test/fuzz_exactness.py --seeds $(SEEDS)
 
 demo: setup
 	$(BIN)/sim_trial --demo --output-dir out/demo
