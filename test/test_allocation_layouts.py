@@ -1145,6 +1145,30 @@ def test_inside_phi_a_clip_within_the_free_values_allowance_keeps_no_residual(co
     np.testing.assert_allclose(u, ref, atol=2e-8)
 
 
+@pytest.mark.parametrize('compiled', [True, False])
+def test_a_warm_clip_that_saturating_beats_is_stepped_past(compiled):
+    """A fuzz case (make fuzz, seed 2579): n = 4, tau at a vertex of Phi, warm, 1e-4 away.
+
+    The warm search settled pattern (0, 1, 0, 0): thruster 2's accurate value lies past its
+    lower bound within its round-off, and the certificate clipped it, leaving J1 =
+    |W_v (B u - tau)| = 1.2e-7 and u 1.2e-5 of the span from the optimum (1, 0, -1, 0),
+    whose J1 is 4.5e-8 (every pattern enumerated by NumPy). Now the pattern with thruster 2
+    saturated does better by its u's residual, so the step goes there (``_unclipped``) and
+    on to the optimum, as a cold start does.
+    """
+    from fuzz_exactness import draw
+    c = draw(2579)
+    kw = {'B': c['B'], 'W_v': c['W_v'], 'fault_bounds': c['s'], 'u_min': c['lo'],
+          'u_max': c['hi'], 'compiled': compiled}
+    cold = HybridAllocator(warm_start=False, **kw).allocate(c['tau']).u
+    warm = HybridAllocator(**kw)
+    warm.allocate(c['before'])
+    u = warm.allocate(c['tau']).u
+    ref = exact_box(c['tau'], c['B'], c['s'] * c['lo'], c['s'] * c['hi'], c['s'], c['W_v'])
+    assert _j1(c['B'], c['W_v'], u, c['tau']) <= _j1(c['B'], c['W_v'], ref, c['tau']) + 1e-12
+    np.testing.assert_allclose(u, cold, atol=1e-9)
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_the_scaling_mode_on_dphi_settles_nothing(n):
     """The scaling mode puts tau on dPhi, and a u that reproduces tau is taken unsettled.

@@ -799,8 +799,11 @@ class FaultState:
         its bound, and clipping it leaves the others where its overshoot put them, a residual
         of |b_j| times the overshoot (test_inside_phi_a_clip_within_...). The pattern with it
         saturated (``_accurate_u``) is then judged by the residual each u has (``_residual``,
-        accurate for the u returned): the saturated one is taken when it does better than
-        that residual's own round-off, a tie left to the certified u (stage 2's optimum).
+        accurate for the u it returns): when it does better beyond that residual's round-off,
+        the step goes to it (the update, a tuple: its own certificate follows, and other
+        thrusters may change after it, test_a_warm_clip_that_saturating_...); a tie is left to
+        the certified u (stage 2's optimum). Should the two alternate, the search's cycle
+        exit and the exhaustive step decide (its ties prefer a u that needed no clip).
         """
         lo, hi = self.lo, self.hi
         alt = list(key)
@@ -815,7 +818,7 @@ class FaultState:
         W = IDENTITY if inner else self._W_rows
         tie = REL * (tn + self.extent) * math.sqrt(sum(x * x for row in W for x in row))
         if self._residual(got[0], t0, t1, t2, inner) + tie < self._residual(u, t0, t1, t2, inner):
-            return got[0]
+            return tuple(alt)
         return u
 
     def _residual_parts(self, key, t0, t1, t2, inner):
@@ -1432,16 +1435,15 @@ class FaultState:
     def exhaustive(self, t0, t1, t2, tn, inside=False):
         """Return (u_alive, key): the lexicographic optimum, every pattern evaluated at once.
 
-        Inside Phi (the W_v = I rows) the optimum's own pattern passes its certificate, so a
-        certified pattern exists; among several (ties within round-off, which give the same u
-        to round-off) the least residual, then the least cost, is taken. Should none pass
-        (not met in testing), the feasible pattern of least residual, then cost, is the
-        fallback. Outside Phi that is the rule itself: every pattern whose free thrusters are
-        within their bounds gives a u in the box, so the least W_v residual of those u is
-        stage 1's optimum and the least cost among its ties stage 2's. The sign tests are
-        not asked there: near dPhi the gradients are of the residual's size, and a sign
-        within the rows' allowance can fail the optimum's own pattern (its multiplier then
-        decides) while another passes (test_the_exhaustive_step_outside_takes_the_least_...).
+        Every pattern whose free thrusters are within their bounds gives a u in the box, so
+        the least residual of those u is stage 1's optimum and the least cost among its ties
+        stage 2's (the W_v residual outside Phi; inside, where the W_v = I rows serve, the
+        optimum leaves none). Inside Phi the patterns the rows certify are candidates too:
+        a certificate takes a free thruster past its bound within its allowance as at it.
+        The sign tests are not asked: near dPhi the gradients are of the residual's size,
+        and a sign within the rows' allowance can fail the optimum's own pattern (its
+        multiplier then decides) while another passes
+        (test_the_exhaustive_step_outside_takes_the_least_...).
         """
         tau = np.array([t0, t1, t2])
         C = self.batch_side(inside)
@@ -1453,14 +1455,13 @@ class FaultState:
         W = self.W_v if not inside else np.eye(3)
         res = np.linalg.norm((U @ self.B_alive.T - tau) @ W.T, axis=1)
         cost = (U * U) @ np.array(self._w)
-        if inside and certified.any():
-            cand = np.flatnonzero(certified)
-        else:
-            X = C[..., 0:3] @ tau + C[..., 3]
-            slack = C[..., 4] * tn + C[..., 5]
-            free = self._keys_arr == 0
-            ok = ~(free & ((X > C[..., 13] + slack) | (X < C[..., 12] - slack)))
-            cand = np.flatnonzero(ok.all(axis=1))
+        X = C[..., 0:3] @ tau + C[..., 3]
+        slack = C[..., 4] * tn + C[..., 5]
+        free = self._keys_arr == 0
+        ok = ~(free & ((X > C[..., 13] + slack) | (X < C[..., 12] - slack)))
+        # Inside Phi the certified patterns too: a certificate clips a free thruster within
+        # its allowance, which can put it outside the ``ok`` test's bounds.
+        cand = np.flatnonzero(ok.all(axis=1) | (certified if inside else False))
         # The rows' u carries up to its allowance per free thruster (REL kappa^2: ~1e-6 of
         # the bounds in an ill-conditioned set), and so its residual up to |W| sum |b_j| e_j:
         # every pattern that close to the least residual is evaluated again accurately
@@ -1475,42 +1476,49 @@ class FaultState:
             key = self._keys[k]
             got = self._accurate_u(key, t0, t1, t2, tn, inside)
             if got is not None:
-                u, err = got
+                u, err, clipped = got
                 best.append((self._residual(u, t0, t1, t2, inside), err, cost_of(u, self._w),
-                             k, u))
+                             k, u, clipped))
         if not best:
-            best = [(res[k], CUT * (tn + self.extent), cost[k], k, U[k].tolist())
+            best = [(res[k], CUT * (tn + self.extent), cost[k], k, U[k].tolist(), False)
                     for k in near.tolist()]
         # Ties: residuals within both patterns' round-off (the accurate u's, not the rows').
         # A tied pattern with a stage-1 sign wrong (_signs: exact where the floats cannot
         # tell, ~2 ms each, this step being rare) lowers its residual by freeing that
         # thruster: it is not the optimum (r8 fuzz case 5120, 1.8e-6 of the bounds off).
+        # A tied pattern whose u needed a free thruster clipped (past its bound within its
+        # allowance, which can be ~100 times its actual error) ties only by that allowance:
+        # one that needed none goes first (r8 review case, 4e-8 off in u).
         least = min(best)
         tied = [b for b in best if b[0] <= least[0] + least[1] + b[1]]
         if len(tied) > 1:
+            tied = [b for b in tied if not b[5]] or tied
+        if len(tied) > 1:
             tied = [b for b in tied if 1 not in self._signs(
                 self._keys[b[3]], t0, t1, t2, inside).values()] or tied
-        k, u = min(tied, key=lambda b: (b[2], b[3]))[3:]
+        k, u = min(tied, key=lambda b: (b[2], b[3]))[3:5]
         return u, self._keys[k]
 
     def _accurate_u(self, key, t0, t1, t2, tn, inner):
-        """Return (u, err): pattern ``key``'s u from ``_free_values``, clipped, and err.
+        """Return (u, err, clipped): pattern ``key``'s u from ``_free_values``, clipped.
 
         err bounds the round-off of u's residual |W (B u - tau)| (W's Frobenius norm times
-        sum |b_j| e_j over the free thrusters, plus REL of tau's and Phi's size). None when
-        a free thruster lies past its bound by more than its round-off e_j: the pattern is
-        then not feasible.
+        sum |b_j| e_j over the free thrusters, plus REL of tau's and Phi's size); clipped:
+        a free thruster lay past its bound (within e_j). None when one lies past its bound
+        by more than its round-off e_j: the pattern is then not feasible.
         """
         u = [self.hi[i] if k > 0 else self.lo[i] for i, k in enumerate(key)]
         W = IDENTITY if inner else self._W_rows
         wn = math.sqrt(sum(x * x for row in W for x in row))
         err = REL * (tn + self.extent)
+        clipped = False
         for j, (x, e) in self._free_values(key, t0, t1, t2, inner).items():
             if x > self.hi[j] + e or x < self.lo[j] - e:
                 return None
+            clipped |= x > self.hi[j] or x < self.lo[j]
             u[j] = min(max(x, self.lo[j]), self.hi[j])
             err += e * math.sqrt(sum(b * b for b in self._cols[j]))
-        return u, wn * err
+        return u, wn * err, clipped
 
     def _residual(self, u, t0, t1, t2, inner):
         """Return |W (B u - tau)| (math.fsum), W = I inside Phi (``inner``), else W_v."""
