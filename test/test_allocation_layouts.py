@@ -1146,18 +1146,23 @@ def test_inside_phi_a_clip_within_the_free_values_allowance_keeps_no_residual(co
 
 
 @pytest.mark.parametrize('compiled', [True, False])
-def test_a_warm_clip_that_saturating_beats_is_stepped_past(compiled):
-    """A fuzz case (make fuzz, seed 2579): n = 4, tau at a vertex of Phi, warm, 1e-4 away.
+@pytest.mark.parametrize('seed', [2579, 39110, 42150])
+def test_make_fuzz_cases_a_warm_call_settles_as_a_cold_one(seed, compiled):
+    """Three ``make fuzz`` cases: warm from a call 1e-4 away, tau at dPhi. Fail before.
 
-    The warm search settled pattern (0, 1, 0, 0): thruster 2's accurate value lies past its
-    lower bound within its round-off, and the certificate clipped it, leaving J1 =
-    |W_v (B u - tau)| = 1.2e-7 and u 1.2e-5 of the span from the optimum (1, 0, -1, 0),
-    whose J1 is 4.5e-8 (every pattern enumerated by NumPy). Now the pattern with thruster 2
-    saturated does better by its u's residual, so the step goes there (``_unclipped``) and
-    on to the optimum, as a cold start does.
+    2579 (n = 4, a vertex, outside): the warm search settled (0, 1, 0, 0), thruster 2's
+    accurate value past its lower bound within its round-off; the certificate clipped it,
+    leaving J1 = |W_v (B u - tau)| = 1.2e-7 and u 1.2e-5 of the span from the optimum
+    (1, 0, -1, 0), J1 4.5e-8 (every pattern enumerated by NumPy). Now the pattern with it
+    saturated does better by its u's residual and the step goes there (``_unclipped``).
+    39110 (n = 4, outside): the same, but saturating the clipped thruster puts another
+    past its bound, so the clip stood: J1 9.7e-8 against 1.4e-9. Now the step goes there
+    all the same. 42150 (n = 5, one dead, tau 1e-8 inside dPhi): the W_v = I rows and the
+    settled signs counted a gradient within its round-off as zero although the u left a
+    residual (J1 2.0e-7; the optimum's 1e-13). Now such a sign is decided exactly.
     """
     from fuzz_exactness import draw
-    c = draw(2579)
+    c = draw(seed)
     kw = {'B': c['B'], 'W_v': c['W_v'], 'fault_bounds': c['s'], 'u_min': c['lo'],
           'u_max': c['hi'], 'compiled': compiled}
     cold = HybridAllocator(warm_start=False, **kw).allocate(c['tau']).u

@@ -772,7 +772,8 @@ class FaultState:
         W_v = I rows (inside Phi), else those of W_v.
         """
         rows = list(c)
-        for i, sign in self._signs(key, t0, t1, t2, inner).items():
+        # Inside Phi settling follows a u that does not reproduce tau (_step_inner): decide.
+        for i, sign in self._signs(key, t0, t1, t2, inner, inner).items():
             rows[ROW * i:ROW * i + 6] = (0.0, 0.0, 0.0, float(sign), 0.0, 0.0)
         lo, hi = self.lo, self.hi
         values = {}
@@ -814,7 +815,9 @@ class FaultState:
             return u
         got = self._accurate_u(tuple(alt), t0, t1, t2, tn, inner)
         if got is None:
-            return u
+            # Saturating it puts another free thruster past its bound: u has not been shown
+            # to do as well, and the search goes on from there (make fuzz seed 39110).
+            return tuple(alt)
         W = IDENTITY if inner else self._W_rows
         tie = REL * (tn + self.extent) * math.sqrt(sum(x * x for row in W for x in row))
         if self._residual(got[0], t0, t1, t2, inner) + tie < self._residual(u, t0, t1, t2, inner):
@@ -839,7 +842,7 @@ class FaultState:
         kappa = (self.layout.cond[mask] if free else 1.0) * (1.0 if inner else self._wv_cond)
         return free, mask, c, mag, W, max(1.0, kappa)
 
-    def _signs(self, key, t0, t1, t2, inner=False):
+    def _signs(self, key, t0, t1, t2, inner=False, decide=False):
         """Return {i: sign} of the signed stage-1 gradient of ``key``'s saturated thrusters.
 
         +1 the wrong sign (thruster i is to be freed), -1 the right one, 0 exactly zero.
@@ -851,8 +854,10 @@ class FaultState:
         the rows' own judgement of dependence). Its round-off is ~ eps kappa |W b_i| |W| |c|,
         so a sign counts beyond REL kappa times that. One within it: outside Phi decided by
         ``_exact_gradients``; inside (``inner``) it is zero, since there the optimum leaves
-        no residual and one of round-off's size is none. A free set of rank 3 leaves no
-        residual: all zero.
+        no residual and one of round-off's size is none, unless ``decide``: the pattern's u
+        leaves one beyond round-off (``reproduces``), so it is not the optimum, and the
+        exact sign names the thruster to free (make fuzz seed 42150). A free set of rank 3
+        leaves no residual: all zero.
         """
         al = self.alive
         rank = self.layout.rank
@@ -884,8 +889,8 @@ class FaultState:
                 e = scale * math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
                 signs[i] = 1 if g > e else -1 if g < -e else 0
                 unresolved |= not signs[i]
-        if unresolved and not inner:
-            exact = self._exact_gradients(key, t0, t1, t2)
+        if unresolved and (decide or not inner):
+            exact = self._exact_gradients(key, t0, t1, t2, inner)
             for i, sign in signs.items():
                 if not sign and i in exact:
                     signs[i] = (exact[i] > 0) - (exact[i] < 0)
@@ -949,17 +954,18 @@ class FaultState:
                 mask |= 1 << al[j]
         return free, mask
 
-    def _exact_gradients(self, key, t0, t1, t2):
+    def _exact_gradients(self, key, t0, t1, t2, inner=False):
         """Return {i: k_i b_i^T Q (B u - tau)} of ``key``'s saturated thrusters, exactly.
 
         Rational arithmetic (fractions) on the state's normalised columns, W_v and bounds as
-        floats hold them: the least squares of the free columns in Q = W_v^T W_v by the
-        normal equations (a column dependent on those before it dropped). Its sign is the
-        problem's own; it costs ~1-2 ms, so only a sign the floats leave within their
-        round-off comes here.
+        floats hold them: the least squares of the free columns in Q = W_v^T W_v (Q = I,
+        ``inner``) by the normal equations (a column dependent on those before it dropped).
+        Its sign is the problem's own; it costs ~1-2 ms, so only a sign the floats leave
+        within their round-off comes here.
         """
         cols = [[Fraction(x) for x in col] for col in self._cols]
-        W = [[Fraction(x) for x in row] for row in self._W_rows]
+        metric = IDENTITY if inner else self._W_rows
+        W = [[Fraction(x) for x in row] for row in metric]
         Q = [[sum(W[k][r] * W[k][s] for k in range(3)) for s in range(3)] for r in range(3)]
 
         def qdot(x, y):
