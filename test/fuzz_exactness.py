@@ -15,8 +15,9 @@ by default, 30,000 calls in about 1.5 minutes). A call off by more than ``OFF`` 
 ``reference_worse`` when its residual is smaller than the reference's beyond round-off (BVLS
 can stop short), ``tied`` when the two residuals are within round-off and u is no worse in
 one of the two stages (which pattern is the optimum is then beyond double precision), else
-``off``, and listed. Exit codes: 0 no call off; 1 a call off; 2 an allocator error that is
-not a refusal (listed), or nothing checked.
+``off``, and listed; a call whose reference is not finite (BVLS can fail) is
+``reference_failed``, listed and not checked. Exit codes: 0 no call off; 1 a call off; 2 an
+allocator error that is not a refusal (listed), or nothing checked.
 """
 
 import argparse
@@ -75,8 +76,8 @@ def draw(seed):
 
 def run(first, last, out=print):
     """Fuzz seeds first..last-1; return (exit code, counts)."""
-    counts = dict.fromkeys(('calls', 'refused', 'errors', 'checked', 'off', 'reference_worse',
-                            'tied', 'setpoints_off'), 0)
+    counts = dict.fromkeys(('calls', 'refused', 'errors', 'reference_failed', 'checked', 'off',
+                            'reference_worse', 'tied', 'setpoints_off'), 0)
     for seed in range(first, last):
         c = draw(seed)
         ref = None
@@ -103,6 +104,10 @@ def run(first, last, out=print):
                 if ref is None:
                     ref = exact_box(c['tau'], c['B'], c['s'] * c['lo'], c['s'] * c['hi'],
                                     c['s'], c['W_v'])
+                if not np.isfinite(ref).all():
+                    counts['reference_failed'] += 1     # BVLS's own NaN: nothing to check
+                    out(f'seed {seed} {mode} warm={warm}: the reference failed ({ref})')
+                    continue
                 counts['checked'] += 1
                 _check(seed, mode, warm, c, result, ref, counts, out, alloc.output.quantise)
     code = 2 if counts['errors'] or not counts['checked'] else 1 if counts['off'] else 0
