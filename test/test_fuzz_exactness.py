@@ -72,3 +72,14 @@ def test_a_reference_that_stops_short_is_counted_apart():
     fuzz_exactness._check(3, 'least_squares', True, c, result, worse, counts, print,
                           _quantise)
     assert counts == {'off': 0, 'reference_worse': 1, 'tied': 0, 'setpoints_off': 0}
+
+
+def test_a_failed_reference_is_counted_and_checks_nothing(monkeypatch):
+    """A reference that is not finite is no verdict: nothing checked is exit code 2."""
+    monkeypatch.setattr(fuzz_exactness, 'exact_box', lambda tau, B, *a: np.full(B.shape[1],
+                                                                                np.nan))
+    lines = []
+    code, counts = fuzz_exactness.run(0, 3, out=lines.append)
+    assert code == 2
+    assert counts['checked'] == 0 and counts['reference_failed'] > 0
+    assert len(lines) == counts['reference_failed']
