@@ -1146,9 +1146,9 @@ def test_inside_phi_a_clip_within_the_free_values_allowance_keeps_no_residual(co
 
 
 @pytest.mark.parametrize('compiled', [True, False])
-@pytest.mark.parametrize('seed', [2579, 39110, 42150])
-def test_make_fuzz_cases_a_warm_call_settles_as_a_cold_one(seed, compiled):
-    """Three ``make fuzz`` cases: warm from a call 1e-4 away, tau at dPhi. Fail before.
+@pytest.mark.parametrize('seed', [2579, 39110, 42150, 50648])
+def test_make_fuzz_cases_warm_and_cold_reach_the_least_residual(seed, compiled):
+    """Four ``make fuzz`` cases: tau at dPhi, warm from a call 1e-4 away or cold. Fail before.
 
     2579 (n = 4, a vertex, outside): the warm search settled (0, 1, 0, 0), thruster 2's
     accurate value past its lower bound within its round-off; the certificate clipped it,
@@ -1160,6 +1160,9 @@ def test_make_fuzz_cases_a_warm_call_settles_as_a_cold_one(seed, compiled):
     all the same. 42150 (n = 5, one dead, tau 1e-8 inside dPhi): the W_v = I rows and the
     settled signs counted a gradient within its round-off as zero although the u left a
     residual (J1 2.0e-7; the optimum's 1e-13). Now such a sign is decided exactly.
+    50648 (n = 6, tau in Phi at a vertex, cold): the search cycled and the exhaustive step
+    took a u of J1 8.7e-8, tied with the optimum by its round-off bound and cheaper. Now in
+    Phi only the candidates that reproduce tau are tied.
     """
     from fuzz_exactness import draw
     c = draw(seed)
@@ -1170,7 +1173,9 @@ def test_make_fuzz_cases_a_warm_call_settles_as_a_cold_one(seed, compiled):
     warm.allocate(c['before'])
     u = warm.allocate(c['tau']).u
     ref = exact_box(c['tau'], c['B'], c['s'] * c['lo'], c['s'] * c['hi'], c['s'], c['W_v'])
-    assert _j1(c['B'], c['W_v'], u, c['tau']) <= _j1(c['B'], c['W_v'], ref, c['tau']) + 1e-12
+    for got in (u, cold):
+        assert _j1(c['B'], c['W_v'], got, c['tau']) <= \
+            _j1(c['B'], c['W_v'], ref, c['tau']) + 1e-12
     np.testing.assert_allclose(u, cold, atol=1e-9)
 
 

@@ -1495,6 +1495,12 @@ class FaultState:
         # A tied pattern whose u needed a free thruster clipped (past its bound within its
         # allowance, which can be ~100 times its actual error) ties only by that allowance:
         # one that needed none goes first (r8 review case, 4e-8 off in u).
+        if inside:
+            # In Phi the optimum reproduces tau (``reproduces``: the rule warm calls use), and
+            # so does every pattern tied with it; err, which bounds each u's residual
+            # round-off, can be far wider (make fuzz seed 50648: a u that did not, 1.8e-6 of
+            # the span off, tied by err and cheaper).
+            best = [b for b in best if self.reproduces(b[4], t0, t1, t2, tn)] or best
         least = min(best)
         tied = [b for b in best if b[0] <= least[0] + least[1] + b[1]]
         if len(tied) > 1:
