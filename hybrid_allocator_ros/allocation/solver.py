@@ -1476,7 +1476,11 @@ class FaultState:
         spread = np.linalg.norm(W, 2) * slack @ np.linalg.norm(self.B_alive, axis=0)
         i0 = cand[np.argmin(res[cand])]
         near = cand[res[cand] <= res[i0] + spread[i0] + spread[cand]]
-        near = near[np.argsort(res[near], kind='stable')][:EXHAUSTIVE_ACCURATE]
+        # Inside Phi the certified first: many feasible patterns can reproduce tau there, in
+        # an order of round-off, and the optimum's own is certified.
+        order = np.lexsort((res[near], ~certified[near])) if inside else \
+            np.argsort(res[near], kind='stable')
+        near = near[order][:EXHAUSTIVE_ACCURATE]
         best = []
         for k in near.tolist():
             key = self._keys[k]
