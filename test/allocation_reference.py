@@ -146,6 +146,17 @@ def exact_box(tau, B, lo, hi, s=None, W_v=np.eye(3)):
     return u
 
 
+def residual_tie(B, W_v, tau):
+    """Return the round-off of a residual |W_v (B u - tau)| of tau's size: below it two tie.
+
+    1e-12 of |W_v| (|tau| + sum |B|): what a u in the box can carry in B u - tau in double
+    precision, with margin (residuals that close are not told apart by the tests or the fuzz).
+    """
+    B = np.asarray(B, float)
+    return 1e-12 * np.linalg.norm(np.asarray(W_v, float), 2) * (
+        np.linalg.norm(np.asarray(tau, float)) + np.abs(B).sum())
+
+
 def n_alive(s):
     """Return the number of thrusters with s_i > 1e-9."""
     return int(np.count_nonzero(np.asarray(s, float) > 1e-9))

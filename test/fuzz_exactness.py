@@ -23,7 +23,7 @@ allocator error that is not a refusal (listed), or nothing checked.
 import argparse
 import sys
 
-from allocation_reference import exact_box, weights
+from allocation_reference import exact_box, residual_tie, weights
 from hybrid_allocator_ros.allocation import HybridAllocator
 from hybrid_allocator_ros.allocation.allocator import MODES
 import numpy as np
@@ -126,8 +126,7 @@ def _check(seed, mode, warm, c, result, ref, counts, out, quantise):
     B, W_v, tau = c['B'], c['W_v'], c['tau']
     j_u = np.linalg.norm(W_v @ (B @ u - tau))
     j_ref = np.linalg.norm(W_v @ (B @ ref - tau))
-    # Round-off of a residual of tau's size: below it two residuals are tied.
-    tie = 1e-12 * np.linalg.norm(W_v, 2) * (np.linalg.norm(tau) + np.abs(B).sum())
+    tie = residual_tie(B, W_v, tau)
     in_box = np.all(u >= c['s'] * c['lo'] - 1e-12) and np.all(u <= c['s'] * c['hi'] + 1e-12)
     if in_box and j_u < j_ref - tie:
         counts['reference_worse'] += 1

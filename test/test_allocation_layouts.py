@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip('quadprog', reason='pip install quadprog==0.1.14 for the core tests')
 
 from allocation_reference import (B_PAPER, exact_box, in_phi, max_scaling_box,  # noqa: E402, I100
-                                  quantise, weights)
+                                  quantise, residual_tie, weights)
 from hybrid_allocator_ros.allocation import (attainable_halfspaces, attainable_volume,  # noqa
                                              codegen, HybridAllocator, manoeuvrability,
                                              OutputStage, polytope_faces, polytope_volume,
@@ -957,7 +957,8 @@ def test_a_free_thruster_the_rows_would_clip_is_settled_from_the_residual(compil
     assert np.all(np.abs(u) <= s)
     np.testing.assert_allclose(u, cold, atol=1e-9)
     assert _j1(B, W_v, u, taus[2]) < 1e-11
-    assert _j1(B, W_v, u, taus[2]) <= _j1(B, W_v, ref, taus[2]) + 1e-12
+    tie = residual_tie(B, W_v, taus[2])
+    assert _j1(B, W_v, u, taus[2]) <= _j1(B, W_v, ref, taus[2]) + tie
 
 
 @pytest.mark.parametrize('compiled', [True, False])
@@ -1020,7 +1021,7 @@ def test_asymmetric_bounds_a_clipped_free_thruster_outside_is_settled(compiled):
         ref = exact_box(np.array(tau), np.array(B), u_min, u_max, np.ones(4), np.array(W_v))
         assert np.all(u <= u_max) and np.all(u >= u_min)
         assert _j1(B, W_v, u, tau) < 1e-11
-        assert _j1(B, W_v, u, tau) <= _j1(B, W_v, ref, tau) + 1e-12
+        assert _j1(B, W_v, u, tau) <= _j1(B, W_v, ref, tau) + residual_tie(B, W_v, tau)
 
 
 @pytest.mark.parametrize('compiled', [True, False])
@@ -1175,7 +1176,7 @@ def test_make_fuzz_cases_warm_and_cold_reach_the_least_residual(seed, compiled):
     ref = exact_box(c['tau'], c['B'], c['s'] * c['lo'], c['s'] * c['hi'], c['s'], c['W_v'])
     for got in (u, cold):
         assert _j1(c['B'], c['W_v'], got, c['tau']) <= \
-            _j1(c['B'], c['W_v'], ref, c['tau']) + 1e-12
+            _j1(c['B'], c['W_v'], ref, c['tau']) + residual_tie(c['B'], c['W_v'], c['tau'])
     np.testing.assert_allclose(u, cold, atol=1e-9)
 
 
