@@ -1180,6 +1180,39 @@ def test_make_fuzz_cases_warm_and_cold_reach_the_least_residual(seed, compiled):
     np.testing.assert_allclose(u, cold, atol=1e-9)
 
 
+def test_the_exhaustive_step_counts_no_clip_of_the_last_bits():
+    """A review's case (r9): three thrusters alive, two of them parallel (B of rank 2).
+
+    The exhaustive step's ties prefer a u that needed no clip. Here the optimum's own pattern
+    (all free) puts thruster 4 5e-16 past its bound, the last bits: counted as a clip, it
+    lost the tie to a pattern of the same residual (exactly: parallel columns) and 24 % more
+    cost, 0.40 of the span off in u. Now a clip that moves the residual less than the
+    round-off of one of tau's size is none.
+    """
+    B = [[50.44259842438971, 90.70566851214441, -239.03493052659806, -4.517225159475056,
+          46.54224172479528, 97.1044880051014],
+         [-57.53674599383552, -144.5084576440104, 380.8204018563297, -2.4285512261587683,
+          -79.24340703257019, 182.6427818258495],
+         [-197.09591107217986, 148.58377225725613, -391.5600012819245, 83.34940231745365,
+          -27.39407020310201, -32.101677412451345]]
+    W_v = np.diag([0.0027875068130715527, 0.000321834621062321, 0.23748790883461435])
+    s = np.array([0.0, 0.3798912491515455, 1.0, 0.0, 0.6274792371294846, 0.0])
+    lo = np.array([-0.7532477691693984, -0.4346413404369504, -0.5125677665660913,
+                   -0.8917761633846053, -0.6736719160464479, -0.343324457488125])
+    hi = np.array([0.4273216612229759, 0.5358023633052694, 0.4846613260887014,
+                   0.6541698108624214, 0.6525269190306773, 0.5540730473924385])
+    tau = np.array([-28.849017569066163, 43.875210242091384, -89.68996598990881])
+    alloc = HybridAllocator(B=B, W_v=W_v, fault_bounds=s, u_min=lo, u_max=hi,
+                            warm_start=False)
+    st = alloc._state
+    t = tau * np.array(alloc._row_scale)
+    u, _ = st.exhaustive(*t, float(np.max(np.abs(t))), False)
+    ref = exact_box(tau, np.array(B), s * lo, s * hi, s, W_v)
+    alive = s > 0
+    np.testing.assert_allclose(u, ref[alive], atol=1e-9)
+    np.testing.assert_allclose(alloc.allocate(tau).u, ref, atol=1e-9)
+
+
 @pytest.mark.parametrize('n', [4, 6])
 def test_the_scaling_mode_on_dphi_settles_nothing(n):
     """The scaling mode puts tau on dPhi, and a u that reproduces tau is taken unsettled.

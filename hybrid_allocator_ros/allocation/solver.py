@@ -28,8 +28,9 @@ biased by epsilon and slow to converge, see shared/notes/allocation-math.md, sec
    itself (``FaultState._settle``), not left to the stage-2 multiplier.
    Only if none certifies does the fixed-point iteration (eq. 16-21) run, to reveal more.
 3. If that stops (eq. 21 or the cap) first, every pattern is evaluated at once (3^n affine
-   maps, NumPy): inside Phi a certified one is taken, outside the feasible one of least W_v
-   residual, then cost (``exhaustive``): exact too, and bounded in time.
+   maps, NumPy): the feasible one of least residual (W_v outside Phi; inside, of those the
+   rows certify too, one that reproduces tau), then of least cost (``exhaustive``): exact
+   too, and bounded in time.
 
 Tolerances are scale-invariant: every sign or bound test compares a value with a bound on its
 own round-off, ``REL * (|a| . |tau| + |b|)`` propagated through the same products that built
@@ -768,8 +769,10 @@ class FaultState:
           ``_free_values`` recomputes the free thrusters accurately.
         The step rule (``step``) then runs on rows whose gradients are those signs (+1 wrong,
         -1 right, 0 tied: the multiplier decides) and whose free thrusters are those values,
-        each with its own allowance: u (a list) or the update (a tuple). ``inner``: the
-        W_v = I rows (inside Phi), else those of W_v.
+        each with its own allowance: u (a list) or the update (a tuple). A u it certifies
+        with a free thruster those values put past its bound goes to ``_unclipped``, which
+        may answer with the pattern that saturates it instead. ``inner``: the W_v = I rows
+        (inside Phi), else those of W_v.
         """
         rows = list(c)
         # Inside Phi settling follows a u that does not reproduce tau (_step_inner): decide.
@@ -800,11 +803,13 @@ class FaultState:
         its bound, and clipping it leaves the others where its overshoot put them, a residual
         of |b_j| times the overshoot (test_inside_phi_a_clip_within_...). The pattern with it
         saturated (``_accurate_u``) is then judged by the residual each u has (``_residual``,
-        accurate for the u it returns): when it does better beyond that residual's round-off,
-        the step goes to it (the update, a tuple: its own certificate follows, and other
-        thrusters may change after it, test_a_warm_clip_that_saturating_...); a tie is left to
-        the certified u (stage 2's optimum). Should the two alternate, the search's cycle
-        exit and the exhaustive step decide (its ties prefer a u that needed no clip).
+        accurate for the u it returns): when it does better beyond the round-off of a
+        residual of tau's size (not of the closed forms, whose bound e_j is the one in
+        doubt; a win by round-off only costs a step), the step goes to it (the update, a
+        tuple: its own certificate follows, and other thrusters may change after it,
+        test_make_fuzz_cases_warm_and_cold_...); a tie is left to the certified u (stage
+        2's optimum). Should the two alternate, the search's cycle exit and the exhaustive
+        step decide (its ties prefer a u that needed no clip).
         """
         lo, hi = self.lo, self.hi
         alt = list(key)
@@ -1446,10 +1451,11 @@ class FaultState:
         stage 2's (the W_v residual outside Phi; inside, where the W_v = I rows serve, the
         optimum leaves none). Inside Phi the patterns the rows certify are candidates too:
         a certificate takes a free thruster past its bound within its allowance as at it.
-        The sign tests are not asked: near dPhi the gradients are of the residual's size,
-        and a sign within the rows' allowance can fail the optimum's own pattern (its
-        multiplier then decides) while another passes
-        (test_the_exhaustive_step_outside_takes_the_least_...).
+        No certificate is asked of a candidate: near dPhi the gradients are of the
+        residual's size, and a sign within the rows' allowance can fail the optimum's own
+        pattern (its multiplier then decides) while another passes
+        (test_the_exhaustive_step_outside_takes_the_least_...). Signs only break ties
+        (below).
         """
         tau = np.array([t0, t1, t2])
         C = self.batch_side(inside)
@@ -1520,20 +1526,23 @@ class FaultState:
 
         err bounds the round-off of u's residual |W (B u - tau)| (W's Frobenius norm times
         sum |b_j| e_j over the free thrusters, plus REL of tau's and Phi's size); clipped:
-        a free thruster lay past its bound (within e_j). None when one lies past its bound
-        by more than its round-off e_j: the pattern is then not feasible.
+        a free thruster lay past its bound (within e_j) by more than moves the residual
+        beyond the round-off of a residual of tau's size (REL (|tau| + extent)): a clip of
+        the last bits is none (r9 review: parallel columns, 5e-16 past). None when one lies
+        past its bound by more than its round-off e_j: the pattern is then not feasible.
         """
         u = [self.hi[i] if k > 0 else self.lo[i] for i, k in enumerate(key)]
         W = IDENTITY if inner else self._W_rows
         wn = math.sqrt(sum(x * x for row in W for x in row))
-        err = REL * (tn + self.extent)
+        err = last = REL * (tn + self.extent)
         clipped = False
         for j, (x, e) in self._free_values(key, t0, t1, t2, inner).items():
             if x > self.hi[j] + e or x < self.lo[j] - e:
                 return None
-            clipped |= x > self.hi[j] or x < self.lo[j]
+            b = math.sqrt(sum(c * c for c in self._cols[j]))
+            clipped |= max(x - self.hi[j], self.lo[j] - x) * b > last
             u[j] = min(max(x, self.lo[j]), self.hi[j])
-            err += e * math.sqrt(sum(b * b for b in self._cols[j]))
+            err += e * b
         return u, wn * err, clipped
 
     def _residual(self, u, t0, t1, t2, inner):
