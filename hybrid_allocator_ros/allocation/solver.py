@@ -1478,7 +1478,7 @@ class FaultState:
         # the bounds in an ill-conditioned set), and so its residual up to |W| sum |b_j| e_j:
         # every pattern that close to the least residual is evaluated again accurately
         # (_free_values), at most EXHAUSTIVE_ACCURATE of them, and judged by that u.
-        slack = np.where(self._keys_arr == 0, C[..., 4] * tn + C[..., 5], 0.0)
+        slack = np.where(free, slack, 0.0)
         spread = np.linalg.norm(W, 2) * slack @ np.linalg.norm(self.B_alive, axis=0)
         i0 = cand[np.argmin(res[cand])]
         near = cand[res[cand] <= res[i0] + spread[i0] + spread[cand]]
