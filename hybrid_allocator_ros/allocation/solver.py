@@ -159,7 +159,7 @@ def _layout(na):
 class _AliveSet:
     """What a fault state takes from B for its alive thrusters (``_alive_set``)."""
 
-    __slots__ = ('cols', 'B_rows', 'mask', 'row_sum', 'col_rows')
+    __slots__ = ('cols', 'B_rows', 'mask', 'row_sum', 'col_rows', 'spans')
 
 
 def _alive_set(layout, alive):
@@ -173,6 +173,10 @@ def _alive_set(layout, alive):
         # The max row sum of |B|: times the largest bound, the size of Phi.
         a.row_sum = max(sum(abs(x) for x in row) for row in a.B_rows) if alive else 0.0
         a.col_rows = [(b0, b1, b2, abs(b0), abs(b1), abs(b2)) for b0, b1, b2 in a.cols]
+        # Per free set (bit j: the j-th alive thruster free), whether it spans R^3.
+        bits = [1 << i for i in alive]
+        a.spans = [layout.rank[sum(b for j, b in enumerate(bits) if f >> j & 1)] == 3
+                   for f in range(1 << len(alive))]
     return a
 
 
@@ -255,7 +259,7 @@ class FaultState:
         self.free_key = (0,) * na
         self.compiled = bool(compiled)
         self._patterns_in = {}
-        self._spans = {}
+        self._spans = aset.spans
         # With W_v = I the rows outside Phi are those inside (same maps, same rel): one cache.
         self._patterns_out = self._patterns_in if self._identity_W else {}
         # Patterns whose neighbourhood prepare() has built, per rows side (shared as above).
@@ -1342,12 +1346,8 @@ class FaultState:
         return None, visited, side, g, f
 
     def _spanning(self, key):
-        """Return whether pattern ``key``'s free set spans R^3 (cached)."""
-        spans = self._spans.get(key)
-        if spans is None:
-            mask = sum(1 << i for i, k in zip(self.alive, key) if k == 0)
-            spans = self._spans[key] = self.layout.rank[mask] == 3
-        return spans
+        """Return whether pattern ``key``'s free set spans R^3."""
+        return self._spans[self._free_id[self._index[key]]]
 
     def _chains(self, t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited, taken,
                 max_iterations, tol):
@@ -1620,17 +1620,20 @@ def _successors(key, out, c=None, t0=0.0, t1=0.0, t2=0.0):
     ``c`` (outside Phi, the W_v rows), the thrusters it releases come first, the one of
     largest stage-1 gradient g_i (the residual's steepest descent) first.
     """
-    singles = [key[:i] + (b,) + key[i + 1:] for i, (a, b) in enumerate(zip(key, out)) if a != b]
+    changed = [i for i, a in enumerate(key) if a != out[i]]
+    if len(changed) > 1 and c is not None:
+        # (-g_i, i) ascending: a tie keeps thruster order; one saturated by the update last.
+        ranked = []
+        for i in changed:
+            if key[i]:
+                r = ROW * i
+                ranked.append((-(c[r] * t0 + c[r + 1] * t1 + c[r + 2] * t2 + c[r + 3]), i))
+            else:
+                ranked.append((math.inf, i))
+        ranked.sort()
+        changed = [i for _, i in ranked]
+    singles = [key[:i] + (out[i],) + key[i + 1:] for i in changed]
     if len(singles) > 1:
-        if c is not None:
-            ranked = []
-            for i, (a, b) in enumerate(zip(key, out)):
-                if a != b:
-                    r = ROW * i
-                    ranked.append((-(c[r] * t0 + c[r + 1] * t1 + c[r + 2] * t2 + c[r + 3])
-                                   if a else math.inf, i))
-            ranked.sort()
-            singles = [key[:i] + (out[i],) + key[i + 1:] for _, i in ranked]
         singles.append(out)
     return singles
 
