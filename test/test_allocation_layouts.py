@@ -1791,6 +1791,95 @@ def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     assert runs[True][1] < runs[False][1] / 4, (runs[True][1], runs[False][1])
 
 
+@pytest.mark.parametrize('n', [4, 5, 6])
+def test_prepare_certifies_the_next_pattern_ahead_and_changes_no_result(n, monkeypatch):
+    """prepare()'s hint: the next call's pattern, certified ahead, taken once the warm fails.
+
+    The smooth trajectory of the test above (W_v other than I, fault changes): with prepare()
+    after every call, most calls that change pattern are certified by the hint (speculate's
+    pattern, tau's motion extrapolated once), and every result is the one without prepare(),
+    bit for bit. speculate builds no rows: prepare() returns what it built, within budget.
+    """
+    rng = np.random.default_rng(241 + n)
+    B, u_min = layout(n, rng)
+    taus = smooth_trajectory(B, 3000, 0.02, (0.31, 0.23, 0.17))
+    faults = [np.ones(n), rng.uniform(0.3, 1.0, n), np.r_[0.0, rng.uniform(0.3, 1.0, n - 1)]]
+    taken = []
+    hinted = solver.FaultState._hinted
+
+    def logged(self, *args):
+        got = hinted(self, *args)
+        taken.append(got is not None)
+        return got
+    monkeypatch.setattr(solver.FaultState, '_hinted', logged)
+    runs = {}
+    for ahead in (False, True):
+        alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+        out, changes, by_hint = [], 0, 0
+        for j, tau in enumerate(taus):
+            if j % 1000 == 0:
+                alloc.set_fault_bounds(faults[j // 1000])
+                assert alloc._hint is None
+            before, n_taken = alloc._warm, len(taken)
+            r = alloc.allocate(tau)
+            out.append((r.u.tolist(), r.region))
+            if before is not None and alloc._warm[1] != before[1]:
+                changes += 1
+                by_hint += len(taken) > n_taken and taken[-1]
+            if ahead:
+                st = alloc._state
+                rows = st.rows_built()
+                assert alloc.prepare(max_patterns=3) == st.rows_built() - rows <= 3
+        runs[ahead] = out
+        if not ahead:
+            assert not taken                    # no prepare(), no hint
+        else:
+            assert by_hint >= 0.8 * changes > 20, (by_hint, changes)
+    assert runs[True] == runs[False]
+
+
+def test_a_hint_that_does_not_hold_or_is_stale_changes_nothing(monkeypatch):
+    """A hint is only an order of trying: one whose certificate fails leaves the call as it was.
+
+    At a call where the warm pattern fails, a hint set by hand to a pattern that does not
+    certify there (inside: every thruster saturated; outside: with a facet that does not
+    prove tau outside) is tried, refused, and the call gives what it gives with no hint; the
+    right pattern's hint left from another warm start is not tried at all.
+    """
+    rng = np.random.default_rng(77)
+    B, u_min = layout(5, rng)
+    taus = smooth_trajectory(B, 600, 0.02, (0.31, 0.23, 0.17))
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
+    alloc.allocate(taus[0])
+    for k in range(1, len(taus)):
+        warm = alloc._warm
+        expect = alloc.allocate(taus[k])
+        if alloc._warm[1] != warm[1]:
+            break
+    assert k < 500
+    st, right = alloc._state, alloc._warm
+    tried = []
+    hinted = solver.FaultState._hinted
+
+    def logged(self, *args):
+        got = hinted(self, *args)
+        tried.append(got is not None)
+        return got
+    monkeypatch.setattr(solver.FaultState, '_hinted', logged)
+    t0, t1, t2 = (taus[k] * np.array(alloc._row_scale)).tolist()
+    g, f = st._gauge_fn(t0, t1, t2, st._gauge_c)
+    sat = (1,) * len(st.alive)
+    wrong = [(sat, True, st.coefficients(sat, True), None),
+             (sat, False, st.coefficients(sat, False), -f if g > 1.0 else f)]
+    stale = (right[1], not right[2], right[4] or st.coefficients(right[1], not right[2]),
+             right[3])
+    for hint, owner in [(wrong[0], warm), (wrong[1], warm), (stale, right)]:
+        alloc._warm, alloc._hint = warm, (owner, hint)
+        got = alloc.allocate(taus[k])
+        assert got.u.tolist() == expect.u.tolist() and got.region == expect.region
+    assert tried == [False, False]
+
+
 def test_search_steps_a_built_candidate_before_one_whose_rows_it_would_build():
     """_search: a candidate with no rows yet waits until the built ones listed are spent.
 

@@ -197,6 +197,8 @@ class HybridAllocator:
         self._carry = (0.0, 0.0, 0.0)
         # The warm call's tau at the last prepare(): with the next one, tau's motion (there).
         self._last_tau = None
+        # (warm start, the pattern certified one call ahead): prepare()'s hint (see there).
+        self._hint = None
         self._state = None
         # prepare() calls with the state in force (see set_fault_bounds): the first state is
         # taken to stay. _preparing: prepare() has been called.
@@ -290,7 +292,7 @@ class HybridAllocator:
             # prepare(), which allocates it again in the new state (see there).
             if self._warm is not None:
                 self._carry = self._warm[6:]
-            self._warm = None
+            self._warm = self._hint = None
             # A state that stayed (SETS_AFTER prepare() calls or more: a fault that came and
             # stays) is followed by another that will: its free sets are computed now. After
             # one replaced within a call or two (a fault estimate), when a call needs them,
@@ -341,7 +343,7 @@ class HybridAllocator:
 
     def reset(self):
         """Forget the warm start."""
-        self._warm = self._carry = self._last_tau = None
+        self._warm = self._carry = self._last_tau = self._hint = None
 
     def prepare(self, max_patterns=4):
         """Build ahead the rows of the patterns the next calls may move to; return how many.
@@ -354,6 +356,14 @@ class HybridAllocator:
         neighbourhood is complete. The first built are those of the pattern the warm one's
         step proposes a few calls ahead, tau's motion since the last prepare() extrapolated
         (``FaultState.prepare``).
+
+        Then, once per warm start, the next call is certified ahead: tau's motion extrapolated
+        once, the pattern it moves to where the warm one fails there (``FaultState.speculate``,
+        with rows already built) is the hint the next call tries right after the warm pattern,
+        before any search. Along a smooth command a call that changes pattern then costs two
+        steps instead of a search (on bench_allocation's long trajectory, the worst call at
+        n = 6 from ~25 to ~10 us). A hint only orders what is tried: it is taken only if its
+        own certificate holds for the next tau.
 
         With no warm start, after a change of fault state (which drops it), the last call's
         tau is first allocated again in the new state (before the first call: tau = 0), so
@@ -395,7 +405,11 @@ class HybridAllocator:
             # carried to an earlier state) is stale, and set_fault_bounds takes this one's.
             self._carry = None
         last, self._last_tau = self._last_tau, warm[6:]
-        return built + self._state.prepare(warm[1], not warm[2], max_patterns, warm, last)
+        built += self._state.prepare(warm[1], not warm[2], max_patterns, warm, last)
+        if max_patterns and (self._hint is None or self._hint[0] is not warm):
+            hint = self._state.speculate(warm, last)
+            self._hint = None if hint is None else (warm, hint)
+        return built
 
     # -- allocation ------------------------------------------------------------------------
     def allocate(self, tau):
@@ -439,7 +453,7 @@ class HybridAllocator:
         warm = self._warm
         tried = None
         if warm is not None and not self._approximate and st.gauge:
-            ua, key, inside, c, f = st.warm_step(t0, t1, t2, tn, warm)
+            ua, key, inside, c, f = st.warm_step(t0, t1, t2, tn, warm, self._hint)
             if ua is not None:
                 # c: key's rows on the side certified (which may not be the warm pattern's);
                 # a pattern certified inside spans R^3 (warm_step checked it); outside, f is

@@ -107,6 +107,11 @@ TOL_GAUGE = 1e-12
 TOL_NEAR = TOL_GAUGE
 _MISSING = object()
 
+
+class _Unbuilt(Exception):
+    """A pattern's rows were asked for while ``FaultState.speculate`` builds none."""
+
+
 _LAYOUTS = {}
 
 
@@ -267,6 +272,7 @@ class FaultState:
         self._prepared_out = self._prepared_in if self._identity_W else set()
         # (key, rows side) -> where prepare() goes on around key (a generator, _around).
         self._cursors = {}
+        self._speculating = False
         self._batch = {}
         self._sets = {}                 # none to compute with no thruster alive (see below)
         self._svd = None
@@ -559,6 +565,8 @@ class FaultState:
         cache = self._patterns_in if inside else self._patterns_out
         c = cache.get(key)
         if c is None:
+            if self._speculating:
+                raise _Unbuilt
             k = self._index[key]
             entry = self._maps_of(inside or self._identity_W, self._free_id[k])
             if entry is not None:
@@ -730,6 +738,55 @@ class FaultState:
             out = step(a0, a1, a2, max(abs(a0), abs(a1), abs(a2)), warm[1], c)
             if out.__class__ is not list:
                 return out
+        return None
+
+    def speculate(self, warm, last):
+        """Certify one call ahead: the pattern the next call moves to, or None (a hint).
+
+        Idle work (``HybridAllocator.prepare``). tau's last motion, from ``last`` to the warm
+        call's, extrapolated once: where the warm pattern fails there, ``warm_step``'s
+        certificate (a pattern other than the warm one) is the hint, (key, inside, c, f)
+        as warm_step returns it. The next call tries it as soon as the warm pattern fails
+        (``_hinted``), before any search: along a smooth command it is the next call's
+        optimum (577 of the 581 pattern changes of bench_allocation's long trajectory at
+        n = 6), so such a call costs two steps, not a search and the gauge. A hint is only
+        an order of trying: it holds only if its own certificate holds for the next tau.
+        No rows are built here (``prepare``'s budget builds them): a certificate that needs
+        one gives no hint.
+        """
+        if warm is None or last is None:
+            return None
+        t0, t1, t2 = warm[6], warm[7], warm[8]
+        a0, a1, a2 = 2.0 * t0 - last[0], 2.0 * t1 - last[1], 2.0 * t2 - last[2]
+        if a0 == t0 and a1 == t1 and a2 == t2:
+            return None
+        self._speculating = True
+        try:
+            got = self.warm_step(a0, a1, a2, max(abs(a0), abs(a1), abs(a2)), warm)
+        except _Unbuilt:
+            return None
+        finally:
+            self._speculating = False
+        if got[0] is None or got[1] == warm[1]:
+            return None
+        return got[1:]
+
+    def _hinted(self, t0, t1, t2, tn, hint):
+        """Certify ``speculate``'s pattern for this tau: warm_step's 5-tuple, or None.
+
+        The certificates are warm_step's own: inside, step_in's (the hint's free set spans
+        R^3: warm_step certified it so), which puts tau in Phi; outside, the hint's facet
+        proving tau clearly outside, then step_out's, a sign left unresolved settled.
+        """
+        key, inside, c, f = hint
+        if inside:
+            out = self._step_in_fn(t0, t1, t2, tn, key, c)
+            return (out, key, True, c, None) if out.__class__ is list else None
+        n0, n1, n2, k = self._facet_rows[f]
+        if (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
+            out = self._step_out(t0, t1, t2, tn, key, c)
+            if out.__class__ is list:
+                return out, key, False, c, f
         return None
 
     def _step_out(self, t0, t1, t2, tn, key, c):
@@ -1084,7 +1141,7 @@ class FaultState:
         return self._chains(t0, t1, t2, tn, warm, f, inside, inner, ukey, u, visited,
                             first in visited, max_iterations, tol) + (inner, f)
 
-    def warm_step(self, t0, t1, t2, tn, warm):
+    def warm_step(self, t0, t1, t2, tn, warm, hint=None):
         """Certify the previous call's pattern, or one near it: (u, key, inside, c, f).
 
         The common call of a smooth command (warm start, rank 3, the least-squares mode): no
@@ -1097,7 +1154,9 @@ class FaultState:
         needed no clipping puts tau in Phi (to round-off). When the warm pattern fails, the
         first pattern near it (``_successors``) is certified next, with the same rows. Should
         that fail too, or tau cross dPhi, the gauge is asked (solve's own test of the side)
-        and the patterns around are searched on the side it names (``_search``).
+        and the patterns around are searched on the side it names (``_search``). A ``hint``
+        (``HybridAllocator.prepare``: (warm, ``speculate``'s pattern)) for this warm start is
+        certified first once the warm pattern fails (``_hinted``).
 
         Returns (u, key, inside, c, f) when certified (c: key's rows, for the next warm start;
         f: outside, the facet that proves it, else None); else (None, visited, side, g, f)
@@ -1125,6 +1184,10 @@ class FaultState:
                 if warm[5] or self._spanning(key):
                     return out, key, True, c, None
                 return None, None, None, None, None
+            if hint is not None and hint[0] is warm:
+                got = self._hinted(t0, t1, t2, tn, hint[1])
+                if got is not None:
+                    return got
             if out is None:
                 return None, None, None, None, None
             if self._jumped(t0, t1, t2, warm):
@@ -1173,6 +1236,11 @@ class FaultState:
             f = warm[3]
             n0, n1, n2, k = self._facet_rows[f]
             if not (n0 * t0 + n1 * t1 + n2 * t2) * k > 1.0 + TOL_NEAR:
+                if hint is not None and hint[0] is warm:
+                    got = self._hinted(t0, t1, t2, tn, hint[1])
+                    if got is not None:
+                        return got
+                    hint = None
                 if self._jumped(t0, t1, t2, warm):
                     return _JUMPED
                 # Another facet may prove it (the gauge: along dPhi outside, the common case),
@@ -1189,6 +1257,10 @@ class FaultState:
             out = self._settle(t0, t1, t2, tn, key, c)
         if out.__class__ is list:
             return out, key, False, c, f
+        if hint is not None and hint[0] is warm:
+            got = self._hinted(t0, t1, t2, tn, hint[1])
+            if got is not None:
+                return got
         if self._jumped(t0, t1, t2, warm):
             return _JUMPED
         # The update next when it changes one thruster, or swaps two (one freed, one
