@@ -228,7 +228,9 @@ def long_trajectory(calls, passes=3):
 
     Each layout runs twice: as is, and with ``HybridAllocator.prepare()`` after every call and
     after every change of fault state, as the node calls it once per executor wake-up, after
-    publishing (idle work, outside the timed call: its own cost is printed below the row).
+    publishing (idle work, outside the timed call: its own cost is printed below the row). It
+    builds rows ahead and certifies the next call's pattern ahead (its hint): how many of the
+    calls that change pattern the hint named is printed too.
     """
     print(f'\nlong trajectory, {calls} calls, fault change every 500, least of {passes} passes: '
           'times in microseconds')
@@ -250,7 +252,7 @@ def long_trajectory(calls, passes=3):
         lists = taus.tolist()
         t_a, t_j, t_q = (np.empty((passes, calls)) for _ in range(3))
         firsts, sides = np.zeros((passes, calls), int), np.zeros((passes, calls), int)
-        t_p, ahead_built = np.zeros(calls), 0
+        t_p, ahead_built, changes, hinted = np.zeros(calls), 0, 0, 0
         for rep in range(passes):
             alloc = HybridAllocator(B=B)
             results = []
@@ -265,6 +267,7 @@ def long_trajectory(calls, passes=3):
                     tau = lists[j]
                     st = alloc._state
                     built, batch = st.rows_built(), len(st._batch)
+                    warm, hint = alloc._warm, alloc._hint
                     t0 = time.perf_counter_ns()
                     r = alloc.allocate(tau)
                     t1 = time.perf_counter_ns()
@@ -274,6 +277,11 @@ def long_trajectory(calls, passes=3):
                     firsts[rep, j] = st.rows_built() - built
                     sides[rep, j] = len(st._batch) - batch
                     results.append(r)
+                    if rep == 0 and warm is not None and alloc._warm is not None and \
+                            alloc._warm[1] != warm[1]:
+                        changes += 1
+                        hinted += hint is not None and hint[0] is warm and \
+                            hint[1][0] == alloc._warm[1]
                     if ahead:
                         t3 = time.perf_counter_ns()
                         got = alloc.prepare()
@@ -324,7 +332,8 @@ def long_trajectory(calls, passes=3):
         if ahead:
             print(f'{"":<16} prepare() after each call: {ahead_built} patterns built ahead, '
                   f'mean {t_p.mean():.2f} us, p99 {np.percentile(t_p, 99):.1f} us, max '
-                  f'{t_p.max():.0f} us per call')
+                  f'{t_p.max():.0f} us per call; of {changes} calls that change pattern, '
+                  f'{hinted} certified by the hint')
     print('targets: max/(5 p50 + jitter) <= 1, p99/qp <= 1.00, p50/qp <= 0.30; steps vs the '
           'reference (sampled) <= 1')
 

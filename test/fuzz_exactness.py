@@ -4,19 +4,23 @@ Each seed draws a layout (n = 4..6, columns of ~100 in size, some 1e-3 of the ot
 in other units, asymmetric bounds, partial fault bounds s_i, sometimes a thruster dead), a W_v
 (diagonal, full of condition up to 1e4, or I) and a tau on a facet, an edge or a vertex of
 Phi, moved off it along the facet's normal by 0 or +-1e-13..1e-8 of |tau|. It is allocated in
-every mode, warm start on (after a call 1e-4 of |tau| away) and off, compiled and not. Every
+every mode, from three starts (``STARTS``), compiled and not: 'warm', after a call 1e-4 of
+|tau| away; 'ahead', the same after one more as far before it and the idle work a node does
+(``HybridAllocator.prepare``, its fault state settled), which then certifies tau's pattern one
+call ahead and has the call try it first (the hint); 'cold', warm start off. Every
 least-squares call, and every call with tau on dPhi or moved into a facet, is checked against
 the reference: u within ``OFF`` of the bounds' span, else its residual |W_v (B u - tau)| and
 cost no worse than the reference's beyond round-off; its setpoints are compared with the
 reference's (``setpoints_off``; a u at a rounding boundary can differ by round-off).
 
 Usage: ``python test/fuzz_exactness.py [--seeds FIRST LAST]`` (``make fuzz``; seeds 0..5000
-by default, 30,000 calls in about 1.5 minutes). A call off by more than ``OFF`` is counted
+by default, 45,000 calls in about 4 minutes). A call off by more than ``OFF`` is counted
 ``reference_worse`` when its residual is smaller than the reference's beyond round-off (BVLS
 can stop short), ``tied`` when the two residuals are within round-off and u is no worse in
 one of the two stages (which pattern is the optimum is then beyond double precision), else
 ``off``, and listed; a call whose reference is not finite (BVLS can fail) is
-``reference_failed``, listed and not checked. Exit codes: 0 no call off; 1 a call off; 2 an
+``reference_failed``, listed and not checked; ``hinted`` counts the 'ahead' calls whose
+pattern the hint named (checked like any other). Exit codes: 0 no call off; 1 a call off; 2 an
 allocator error that is not a refusal (listed), or nothing checked.
 """
 
@@ -25,11 +29,13 @@ import sys
 
 from allocation_reference import exact_box, residual_tie, weights
 from hybrid_allocator_ros.allocation import HybridAllocator
-from hybrid_allocator_ros.allocation.allocator import MODES
+from hybrid_allocator_ros.allocation.allocator import MODES, SETS_AFTER
 import numpy as np
 
 #: A call is off when max |u - u_ref| exceeds this share of a thruster's span.
 OFF = 1e-6
+#: How each case is started (see the module docstring).
+STARTS = ('warm', 'ahead', 'cold')
 
 
 def draw(seed):
@@ -77,24 +83,36 @@ def draw(seed):
 def run(first, last, out=print):
     """Fuzz seeds first..last-1; return (exit code, counts)."""
     counts = dict.fromkeys(('calls', 'refused', 'errors', 'reference_failed', 'checked', 'off',
-                            'reference_worse', 'tied', 'setpoints_off'), 0)
+                            'reference_worse', 'tied', 'setpoints_off', 'hinted'), 0)
     for seed in range(first, last):
         c = draw(seed)
         ref = None
         for mode in MODES:
-            for warm in (True, False):
+            for warm in STARTS:
                 counts['calls'] += 1
                 try:
                     alloc = HybridAllocator(B=c['B'], W_v=c['W_v'], fault_bounds=c['s'],
                                             u_min=c['lo'], u_max=c['hi'], mode=mode,
-                                            warm_start=warm, compiled=seed % 2 == 0)
+                                            warm_start=warm != 'cold', compiled=seed % 2 == 0)
                 except ValueError:
                     counts['refused'] += 1      # a reason given: conditioning beyond the limits
                     continue
                 try:
-                    if warm:
+                    hint = None
+                    if warm == 'ahead':
+                        # tau's motion extrapolated from the two calls before lands on tau.
+                        alloc.allocate(2 * c['before'] - c['tau'])
+                        for _ in range(SETS_AFTER):
+                            alloc.prepare()
+                    if warm != 'cold':
                         alloc.allocate(c['before'])
+                    if warm == 'ahead':
+                        alloc.prepare()
+                        hint = alloc._hint
                     result = alloc.allocate(c['tau'])
+                    if hint is not None and alloc._warm is not None and \
+                            alloc._warm[1] == hint[1][0]:
+                        counts['hinted'] += 1   # certified by the hint's pattern
                 except Exception as e:          # noqa: B902 - every failure is counted
                     counts['errors'] += 1
                     out(f'seed {seed} {mode} warm={warm}: {e!r}')
