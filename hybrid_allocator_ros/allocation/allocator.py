@@ -357,13 +357,16 @@ class HybridAllocator:
         step proposes a few calls ahead, tau's motion since the last prepare() extrapolated
         (``FaultState.prepare``).
 
-        Then, once per warm start, the next call is certified ahead: tau's motion extrapolated
-        once, the pattern it moves to where the warm one fails there (``FaultState.speculate``,
-        with rows already built) is the hint the next call tries right after the warm pattern,
-        before any search. Along a smooth command a call that changes pattern then costs two
-        steps instead of a search (on bench_allocation's long trajectory, the worst call at
-        n = 6 from ~25 to ~10 us). A hint only orders what is tried: it is taken only if its
-        own certificate holds for the next tau.
+        Then, once per warm start where calls take the warm step (the least-squares mode, a
+        state of rank 3) and rows are built ahead (``max_patterns`` > 0, a settled state), the
+        next call is certified ahead: tau's motion extrapolated once, the pattern it moves to
+        where the warm one fails there (``FaultState.speculate``: rows already built, no sign
+        settled) is the hint the next call tries right after the warm pattern, before any
+        search. Along a smooth command a call that changes pattern then costs two steps
+        instead of the gauge and a search (on bench_allocation's long trajectory at n = 6 the
+        worst call, 24-48 us, about halved). A hint only orders what is tried: it is taken
+        only if its own certificate holds for the next tau, so the result is the same to the
+        certificates' round-off (where two patterns tie, the first tried wins).
 
         With no warm start, after a change of fault state (which drops it), the last call's
         tau is first allocated again in the new state (before the first call: tau = 0), so
@@ -406,8 +409,12 @@ class HybridAllocator:
             self._carry = None
         last, self._last_tau = self._last_tau, warm[6:]
         built += self._state.prepare(warm[1], not warm[2], max_patterns, warm, last)
-        if max_patterns and (self._hint is None or self._hint[0] is not warm):
-            hint = self._state.speculate(warm, last)
+        # Only where allocate() takes the warm step (least squares, a state of rank 3, which
+        # has the gauge): elsewhere no call would try a hint.
+        st = self._state
+        if max_patterns and not self._approximate and st.gauge and \
+                (self._hint is None or self._hint[0] is not warm):
+            hint = st.speculate(warm, last)
             self._hint = None if hint is None else (warm, hint)
         return built
 

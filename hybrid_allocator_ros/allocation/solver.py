@@ -108,8 +108,8 @@ TOL_NEAR = TOL_GAUGE
 _MISSING = object()
 
 
-class _Unbuilt(Exception):
-    """A pattern's rows were asked for while ``FaultState.speculate`` builds none."""
+class _Declined(Exception):
+    """Work ``FaultState.speculate`` leaves to the call: rows to build, a sign to settle."""
 
 
 _LAYOUTS = {}
@@ -566,7 +566,7 @@ class FaultState:
         c = cache.get(key)
         if c is None:
             if self._speculating:
-                raise _Unbuilt
+                raise _Declined
             k = self._index[key]
             entry = self._maps_of(inside or self._identity_W, self._free_id[k])
             if entry is not None:
@@ -751,8 +751,9 @@ class FaultState:
         optimum (577 of the 581 pattern changes of bench_allocation's long trajectory at
         n = 6), so such a call costs two steps, not a search and the gauge. A hint is only
         an order of trying: it holds only if its own certificate holds for the next tau.
-        No rows are built here (``prepare``'s budget builds them): a certificate that needs
-        one gives no hint.
+        No rows are built here (``prepare``'s budget builds them) and no sign is settled
+        (``_settle``: exact arithmetic, up to milliseconds near dPhi): a certificate that
+        needs either gives no hint.
         """
         if warm is None or last is None:
             return None
@@ -763,7 +764,7 @@ class FaultState:
         self._speculating = True
         try:
             got = self.warm_step(a0, a1, a2, max(abs(a0), abs(a1), abs(a2)), warm)
-        except _Unbuilt:
+        except _Declined:
             return None
         finally:
             self._speculating = False
@@ -833,8 +834,10 @@ class FaultState:
         each with its own allowance: u (a list) or the update (a tuple). A u it certifies
         with a free thruster those values put past its bound goes to ``_unclipped``, which
         may answer with the pattern that saturates it instead. ``inner``: the W_v = I rows
-        (inside Phi), else those of W_v.
+        (inside Phi), else those of W_v. Declined while ``speculate`` runs.
         """
+        if self._speculating:
+            raise _Declined
         rows = list(c)
         # Inside Phi settling follows a u that does not reproduce tau (_step_inner): decide.
         for i, sign in self._signs(key, t0, t1, t2, inner, inner).items():
@@ -1184,12 +1187,14 @@ class FaultState:
                 if warm[5] or self._spanning(key):
                     return out, key, True, c, None
                 return None, None, None, None, None
+            if out is None:
+                return None, None, None, None, None
+            # Not for a clipped u (None): its thruster is past a bound within round-off, where
+            # the pattern with it saturated ties; the full path decides, as with no hint.
             if hint is not None and hint[0] is warm:
                 got = self._hinted(t0, t1, t2, tn, hint[1])
                 if got is not None:
                     return got
-            if out is None:
-                return None, None, None, None, None
             if self._jumped(t0, t1, t2, warm):
                 return _JUMPED
             visited = {key: out}
