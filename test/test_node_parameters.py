@@ -431,6 +431,19 @@ def test_diagnostics_error_for_internal_errors_in_the_window():
     assert status_of(stats, 0).level == DiagnosticStatus.OK
 
 
+def test_diagnostics_tell_a_failed_prepare_from_a_dropped_wrench():
+    """The idle work failing (prepare) is ERROR in its window and says no wrench was lost."""
+    stats = ros_diagnostics.AllocationStats()
+    stats.prepare_errors += 3
+    status = status_of(stats, 0)
+    assert status.level == DiagnosticStatus.ERROR
+    assert '3 failures of the idle work ahead (prepare; no wrench lost)' in status.message
+    assert 'dropped' not in status.message
+    values = {v.key: v.value for v in status.values}
+    assert values['prepare_errors'] == '3' and values['internal_errors'] == '0'
+    assert status_of(stats, 0).level == DiagnosticStatus.OK
+
+
 def _core_reason(**kwargs):
     """Return the core's own ValueError text for HybridAllocator(**kwargs)."""
     with pytest.raises(ValueError) as info:

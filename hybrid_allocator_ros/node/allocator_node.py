@@ -367,15 +367,17 @@ class HybridAllocatorNode(Node):
         """Idle work once everything of a wake-up is published (HybridAllocator.prepare).
 
         The rows of the saturation patterns the next wrenches may move to are built now, not
-        inside the next allocation: a few microseconds here, after the setpoints went out,
-        instead of a first-use spike on the command path.
+        inside the next allocation, and the next wrench's pattern is certified ahead (its
+        hint): microseconds here, up to ~0.1 ms where it builds rows, after the setpoints
+        went out, instead of a first-use spike or a search on the command path. A failure
+        loses no wrench: it is counted apart (``prepare_errors``) and logged.
         """
         if self._allocator is None:
             return
         try:
             self._allocator.prepare()
         except Exception as exc:  # noqa: B902 - the node must outlive any input
-            self._stats.internal_errors += 1
+            self._stats.prepare_errors += 1
             if self._log_gate.due('prepare'):
                 self.get_logger().error(f'building patterns ahead failed: {exc!r}')
 

@@ -23,6 +23,8 @@ class AllocationStats:
         self.rejected_wrench = 0
         self.rejected_faults = 0
         self.internal_errors = 0
+        # The idle work after a wake-up (HybridAllocator.prepare) failing: no wrench lost.
+        self.prepare_errors = 0
         self.total_iterations_max = 0
         self.fault_state_changes = 0
         self.fault_state_seconds_total = 0.0
@@ -35,6 +37,7 @@ class AllocationStats:
         self.allocator_build_seconds_last = 0.0
         self._reported_rejects = 0
         self._reported_errors = 0
+        self._reported_prepare_errors = 0
         self._reset_window()
 
     def _reset_window(self):
@@ -101,8 +104,10 @@ class AllocationStats:
         Level: OK when healthy; WARN for a fault in force (some s_i < 1), a timed-out input,
         rejected messages in this window or an allocation in this window whose fixed-point
         iteration ran up to a non-zero max_iterations (as recorded); ERROR when
-        fewer than three thrusters are alive (the attainable set has no volume) or an
-        internal error dropped a wrench in this window (the node's own bug: never silent).
+        fewer than three thrusters are alive (the attainable set has no volume), an
+        internal error dropped a wrench in this window, or the idle work ahead failed in it
+        (``prepare_errors``: no wrench lost, but the node's own bug all the same: never
+        silent).
         """
         mean_it = (self.window_iterations_sum / self.window_count) if self.window_count else 0.0
         at_cap = self.window_at_cap
@@ -111,6 +116,8 @@ class AllocationStats:
         self._reported_rejects = rejects
         new_errors = self.internal_errors - self._reported_errors
         self._reported_errors = self.internal_errors
+        new_prepare_errors = self.prepare_errors - self._reported_prepare_errors
+        self._reported_prepare_errors = self.prepare_errors
         faulty = [f'{n}={s:.3g}' for n, s in zip(names, in_force) if s < 1.0]
         problems = []
         level = DiagnosticStatus.OK
@@ -120,6 +127,10 @@ class AllocationStats:
         if new_errors:
             level = DiagnosticStatus.ERROR
             problems.append(f'{new_errors} wrenches dropped by an internal error')
+        if new_prepare_errors:
+            level = DiagnosticStatus.ERROR
+            problems.append(f'{new_prepare_errors} failures of the idle work ahead (prepare; '
+                            'no wrench lost)')
         if faulty:
             problems.append('fault in force: ' + ', '.join(faulty))
         if watchdog == TIMED_OUT:
@@ -149,6 +160,7 @@ class AllocationStats:
             ('rejected_wrench', str(self.rejected_wrench)),
             ('rejected_faults', str(self.rejected_faults)),
             ('internal_errors', str(self.internal_errors)),
+            ('prepare_errors', str(self.prepare_errors)),
             ('watchdog', watchdog),
             ('watchdog_trips', str(watchdog_trips)),
             ('input_timeout', f'{input_timeout:g}'),
