@@ -230,7 +230,8 @@ def long_trajectory(calls, passes=3):
     after every change of fault state, as the node calls it once per executor wake-up, after
     publishing (idle work, outside the timed call: its own cost is printed below the row). It
     builds rows ahead and certifies the next call's pattern ahead (its hint): how many of the
-    calls that change pattern the hint named is printed too.
+    calls that change pattern took the hint's pattern is printed too (the hint is tried first
+    once the warm pattern fails, so these are the calls it certified).
     """
     print(f'\nlong trajectory, {calls} calls, fault change every 500, least of {passes} passes: '
           'times in microseconds')
@@ -333,7 +334,7 @@ def long_trajectory(calls, passes=3):
             print(f'{"":<16} prepare() after each call: {ahead_built} patterns built ahead, '
                   f'mean {t_p.mean():.2f} us, p99 {np.percentile(t_p, 99):.1f} us, max '
                   f'{t_p.max():.0f} us per call; of {changes} calls that change pattern, '
-                  f'{hinted} certified by the hint')
+                  f"{hinted} took the hint's pattern")
     print('targets: max/(5 p50 + jitter) <= 1, p99/qp <= 1.00, p50/qp <= 0.30; steps vs the '
           'reference (sampled) <= 1')
 

@@ -6,8 +6,9 @@ in other units, asymmetric bounds, partial fault bounds s_i, sometimes a thruste
 Phi, moved off it along the facet's normal by 0 or +-1e-13..1e-8 of |tau|. It is allocated in
 every mode, from three starts (``STARTS``), compiled and not: 'warm', after a call 1e-4 of
 |tau| away; 'ahead', the same after one more as far before it and the idle work a node does
-(``HybridAllocator.prepare``, its fault state settled), which then certifies tau's pattern one
-call ahead and has the call try it first (the hint); 'cold', warm start off. Every
+(``HybridAllocator.prepare``, its fault state settled), which then certifies the pattern one
+call ahead (tau's motion extrapolated: on tau, or 1e-12..1e-5 of |tau| off it) and has the
+call try it first (the hint); 'cold', warm start off. Every
 least-squares call, and every call with tau on dPhi or moved into a facet, is checked against
 the reference: u within ``OFF`` of the bounds' span, else its residual |W_v (B u - tau)| and
 cost no worse than the reference's beyond round-off; its setpoints are compared with the
@@ -76,8 +77,11 @@ def draw(seed):
     before = tau - rng.normal(size=3) * 1e-4 * np.linalg.norm(tau)
     # In Phi: on dPhi, or into a facet's interior (from an edge or a vertex, -normal can leave).
     inside = d == 0.0 or (d < 0 and geometry == 0)
+    # The 'ahead' start's extrapolation misses tau by this (drawn last: the rest is as before).
+    miss = rng.normal(size=3) * np.linalg.norm(tau) * (
+        0.0 if rng.random() < 0.3 else 10 ** rng.uniform(-12, -5))
     return {'B': B, 'lo': lo, 'hi': hi, 's': s, 'W_v': W_v, 'tau': tau, 'before': before,
-            'inside': inside}
+            'inside': inside, 'miss': miss}
 
 
 def run(first, last, out=print):
@@ -100,8 +104,9 @@ def run(first, last, out=print):
                 try:
                     hint = None
                     if warm == 'ahead':
-                        # tau's motion extrapolated from the two calls before lands on tau.
-                        alloc.allocate(2 * c['before'] - c['tau'])
+                        # tau's motion extrapolated from the two calls before lands on tau,
+                        # or misses it by up to 1e-5 of |tau| ('miss').
+                        alloc.allocate(2 * c['before'] - c['tau'] - c['miss'])
                         for _ in range(SETS_AFTER):
                             alloc.prepare()
                     if warm != 'cold':
