@@ -151,3 +151,47 @@ def test_a_hint_changes_u_by_round_off_at_most_and_toward_the_reference():
     assert np.max(np.abs(with_hint.u - ref) / span) <= \
         np.max(np.abs(without.u - ref) / span) + 1e-12
     assert with_hint.region == without.region
+
+
+def test_a_copy_sharing_the_state_allocates_while_the_other_speculates(monkeypatch):
+    """with_options' copy shares the fault states: speculation declines only in its thread.
+
+    While one allocator speculates (prepare()), its copy allocates in another thread a tau
+    that needs rows not built yet: it builds them and answers, as with no speculation (the
+    second thread is started and joined from inside speculate, so the overlap is certain).
+    On 14077de the copy raised the private _Declined (review of that commit).
+    """
+    import threading
+    rng = np.random.default_rng(1)
+    B = rng.normal(size=(3, 5))
+    a1 = HybridAllocator(B=B)
+    for _ in range(16):
+        a1.prepare()
+    a2 = a1.with_options(tol=1e-9, max_iterations=20, mode='least_squares', warm_start=True)
+    assert a2._state is a1._state
+    far = -3.0 * np.abs(B).sum(axis=1)
+    expect = HybridAllocator(B=B).allocate(far)
+    got = []
+    warm_step = solver.FaultState.warm_step
+
+    def meanwhile(self, *args, **kwargs):
+        if self._speculating and not got:
+            def other():
+                try:
+                    a2.reset()
+                    got.append(a2.allocate(far))
+                except Exception as e:      # noqa: B902 - the finding is any exception
+                    got.append(e)
+            thread = threading.Thread(target=other)
+            thread.start()
+            thread.join()
+        return warm_step(self, *args, **kwargs)
+    monkeypatch.setattr(solver.FaultState, 'warm_step', meanwhile)
+    k = np.arange(40) * 0.03
+    for tau in 1.3 * np.abs(B).sum(axis=1) * np.stack(
+            [np.sin(0.7 * k), np.sin(0.5 * k + 1.0), np.sin(0.3 * k + 2.0)], axis=1):
+        a1.allocate(tau)
+        a1.prepare()
+    assert got, 'speculate never ran'
+    assert not isinstance(got[0], Exception), repr(got[0])
+    assert got[0].u.tolist() == expect.u.tolist()

@@ -234,7 +234,9 @@ class HybridAllocator:
 
         The options that leave the fault states alone (their meaning as in the constructor,
         checked alike): a change of them builds no fault state again. The copy has its own
-        cache of (shared, read-only) fault states: this allocator is left as it was.
+        cache of the fault states, shared with this one (their caches grow as either
+        allocates, and nothing either returns depends on what they hold): this allocator is
+        left as it was.
         """
         new = self._copy()
         new.tol = _check_positive(tol, 'tol')

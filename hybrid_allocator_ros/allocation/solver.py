@@ -65,6 +65,7 @@ pseudoinverse (steps 1-2) comes next, with what the warm start saw fail not redo
 from fractions import Fraction
 import itertools
 import math
+import threading
 
 import numpy as np
 
@@ -272,7 +273,9 @@ class FaultState:
         self._prepared_out = self._prepared_in if self._identity_W else set()
         # (key, rows side) -> where prepare() goes on around key (a generator, _around).
         self._cursors = {}
-        self._speculating = False
+        # The thread speculate() runs in, else None: allocators sharing this state
+        # (with_options) may allocate in other threads meanwhile, and nothing declines there.
+        self._speculating = None
         self._batch = {}
         self._sets = {}                 # none to compute with no thruster alive (see below)
         self._svd = None
@@ -565,8 +568,8 @@ class FaultState:
         cache = self._patterns_in if inside else self._patterns_out
         c = cache.get(key)
         if c is None:
-            if self._speculating:
-                raise _Declined
+            if self._speculating is not None:
+                self._decline()
             k = self._index[key]
             entry = self._maps_of(inside or self._identity_W, self._free_id[k])
             if entry is not None:
@@ -761,16 +764,21 @@ class FaultState:
         a0, a1, a2 = 2.0 * t0 - last[0], 2.0 * t1 - last[1], 2.0 * t2 - last[2]
         if a0 == t0 and a1 == t1 and a2 == t2:
             return None
-        self._speculating = True
+        self._speculating = threading.get_ident()
         try:
             got = self.warm_step(a0, a1, a2, max(abs(a0), abs(a1), abs(a2)), warm)
         except _Declined:
             return None
         finally:
-            self._speculating = False
+            self._speculating = None
         if got[0] is None or got[1] == warm[1]:
             return None
         return got[1:]
+
+    def _decline(self):
+        """Raise _Declined in the thread ``speculate`` runs in (its work, see there)."""
+        if self._speculating == threading.get_ident():
+            raise _Declined
 
     def _hinted(self, t0, t1, t2, tn, hint):
         """Certify ``speculate``'s pattern for this tau: warm_step's 5-tuple, or None.
@@ -836,8 +844,8 @@ class FaultState:
         may answer with the pattern that saturates it instead. ``inner``: the W_v = I rows
         (inside Phi), else those of W_v. Declined while ``speculate`` runs.
         """
-        if self._speculating:
-            raise _Declined
+        if self._speculating is not None:
+            self._decline()
         rows = list(c)
         # Inside Phi settling follows a u that does not reproduce tau (_step_inner): decide.
         for i, sign in self._signs(key, t0, t1, t2, inner, inner).items():
