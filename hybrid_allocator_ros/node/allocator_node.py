@@ -368,9 +368,9 @@ class HybridAllocatorNode(Node):
 
         The rows of the saturation patterns the next wrenches may move to are built now, not
         inside the next allocation, and the next wrench's pattern is certified ahead (its
-        hint): microseconds here, up to ~0.1 ms where it builds rows, after the setpoints
-        went out, instead of a first-use spike or a search on the command path. A failure
-        loses no wrench: it is counted apart (``prepare_errors``) and logged.
+        hint): microseconds here (p99 below 0.1 ms: the calls that build rows), after the
+        setpoints went out, instead of a first-use spike or a search on the command path. A
+        failure loses no wrench: it is counted apart (``prepare_errors``) and logged.
         """
         if self._allocator is None:
             return
