@@ -1791,6 +1791,19 @@ def test_prepare_builds_the_neighbours_ahead_and_changes_no_result(n):
     assert runs[True][1] < runs[False][1] / 4, (runs[True][1], runs[False][1])
 
 
+def _log_hints(monkeypatch):
+    """Return the list FaultState._hinted appends to: True for a hint taken, else False."""
+    tried = []
+    hinted = solver.FaultState._hinted
+
+    def logged(self, *args):
+        got = hinted(self, *args)
+        tried.append(got is not None)
+        return got
+    monkeypatch.setattr(solver.FaultState, '_hinted', logged)
+    return tried
+
+
 @pytest.mark.parametrize('n', [4, 5, 6])
 def test_prepare_certifies_the_next_pattern_ahead_and_changes_no_result(n, monkeypatch):
     """prepare()'s hint: the next call's pattern, certified ahead, taken once the warm fails.
@@ -1804,14 +1817,7 @@ def test_prepare_certifies_the_next_pattern_ahead_and_changes_no_result(n, monke
     B, u_min = layout(n, rng)
     taus = smooth_trajectory(B, 3000, 0.02, (0.31, 0.23, 0.17))
     faults = [np.ones(n), rng.uniform(0.3, 1.0, n), np.r_[0.0, rng.uniform(0.3, 1.0, n - 1)]]
-    taken = []
-    hinted = solver.FaultState._hinted
-
-    def logged(self, *args):
-        got = hinted(self, *args)
-        taken.append(got is not None)
-        return got
-    monkeypatch.setattr(solver.FaultState, '_hinted', logged)
+    taken = _log_hints(monkeypatch)
     runs = {}
     for ahead in (False, True):
         alloc = HybridAllocator(B=B, u_min=u_min, W_v=[1.0, 0.3, 2.0])
@@ -1858,14 +1864,7 @@ def test_a_hint_that_does_not_hold_or_is_stale_changes_nothing(monkeypatch):
             break
     assert k < 500
     st, right = alloc._state, alloc._warm
-    tried = []
-    hinted = solver.FaultState._hinted
-
-    def logged(self, *args):
-        got = hinted(self, *args)
-        tried.append(got is not None)
-        return got
-    monkeypatch.setattr(solver.FaultState, '_hinted', logged)
+    tried = _log_hints(monkeypatch)
     t0, t1, t2 = (taus[k] * np.array(alloc._row_scale)).tolist()
     g, f = st._gauge_fn(t0, t1, t2, st._gauge_c)
     sat = (1,) * len(st.alive)
