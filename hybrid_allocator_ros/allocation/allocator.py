@@ -366,7 +366,7 @@ class HybridAllocator:
         settled) is the hint the next call tries right after the warm pattern, before any
         search. Along a smooth command a call that changes pattern then costs two steps
         instead of the gauge and a search (on bench_allocation's long trajectory at n = 6 the
-        worst call, 24-48 us, about halved). A hint only orders what is tried: it is taken
+        worst call went from 32-48 to 13-16 us). A hint only orders what is tried: it is taken
         only if its own certificate holds for the next tau, so the result is the same to the
         certificates' round-off (where two patterns tie, the first tried wins).
 
