@@ -179,14 +179,14 @@ def test_a_fault_estimate_and_a_flood_of_bad_wrenches_log_a_line_per_period_not_
         monkeypatch.setattr(node, 'get_logger', lambda: lines)
         rng = np.random.default_rng(5)
         for s in rng.uniform(0.3, 1.0, (100, 4)):
-            node._on_faults_alone(faults_cdr(s.tolist()))
+            node._on_faults_alone(faults_cdr(s.tolist()), {})
         assert node._stats.fault_state_changes >= 100
         # Each message timed whole (parsing, state, log, echo, idle work): at least its state.
         assert node._stats.fault_messages == 100
         assert node._stats.fault_message_seconds_total >= node._stats.fault_state_seconds_total
         info = [m for sev, m in lines.lines if sev == 'info']
         assert 1 <= len(info) <= 2, info
-        node._on_faults_alone(faults_cdr([0.0, 1.0, 1.0, 1.0]))
+        node._on_faults_alone(faults_cdr([0.0, 1.0, 1.0, 1.0]), {})
         info = [m for sev, m in lines.lines if sev == 'info']
         assert info[-1].startswith('thruster_faults: [0.0, 1.0, 1.0, 1.0]')
         before = len(lines.lines)

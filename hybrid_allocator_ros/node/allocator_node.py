@@ -318,50 +318,76 @@ class HybridAllocatorNode(Node):
             self._on_faults(early)
 
     def _on_wrench_queued(self, msg, info):
-        """Allocate ``msg`` (CDR bytes), then the wrenches queued behind it, in reception order.
+        """Allocate ``msg`` (CDR bytes) and what is queued behind it (``_drain``)."""
+        self._drain((msg, info), None)
 
-        One executor wake-up costs several times the allocation itself (rclpy rebuilds its
-        wait set from every entity), so when wrenches queue up (a replay's pipelined window,
-        a burst) they are taken here directly from the subscription: one setpoints message
-        each, as before. A fault message queued meanwhile takes effect exactly where it was
-        received among them (the subscriptions' reception times); parameter requests and
-        timers wait for the end of the batch (at most DRAIN_MAX more wrenches), as they wait
-        for a callback, so a parameter change still falls between two wrenches.
+    def _drain(self, wrench, faults):
+        """Take everything queued, in reception order, in this executor wake-up; return wrenches.
+
+        ``wrench`` or ``faults`` is the message the executor delivered, (CDR bytes, info), the
+        other None. One executor wake-up costs several times the allocation itself (rclpy
+        rebuilds its wait set from every entity), so the wrenches and fault messages queued
+        meanwhile (a replay's pipelined window, a burst, a fault detector publishing in the
+        controller's cycle) are taken here directly from the subscriptions: one setpoints
+        message per wrench, as before, and each fault message in force exactly where it was
+        received among them (the subscriptions' reception times, ``_received_first``): a
+        message is handled once the other queue was looked at after it was taken, so whatever
+        that queue still holds came later. Parameter requests and timers wait for the end,
+        as they wait for a callback (a parameter change still falls between two wrenches):
+        no more wrenches are taken than DRAIN_MAX, beyond those that settle the place of a
+        fault message taken already. Then the idle work (``_prepare_ahead``).
         """
         # A new wake-up: the subscriber counts are asked again (see _listeners).
         self._listener_cache = None
         if self._takers is None or self._allocator is None:
-            self._on_wrench_raw(msg)
+            if wrench is not None:
+                self._on_wrench_raw(wrench[0])
+            else:
+                self._on_faults(faults[0])
             self._prepare_ahead()
-            return
+            return int(wrench is not None)
         if self._batch_outputs:
             self._held_outputs = {}
+        allocated = 0
         try:
-            held = self._take(1)
-            drained = 0
             while True:
-                while held is not None and _received_first(held[1], info):
-                    # The outputs of the wrenches before a fault message go out before its
-                    # echo, as without batch_outputs.
-                    self._release_outputs()
-                    self._on_faults(held[0])
-                    held = self._take(1)
-                self._on_wrench_raw(msg)
-                if drained >= DRAIN_MAX and held is None:
+                if wrench is not None and faults is not None:
+                    if _received_first(faults[1], wrench[1]):
+                        self._apply_taken(faults[0])
+                        faults = None
+                    else:
+                        self._on_wrench_raw(wrench[0])
+                        wrench, allocated = None, allocated + 1
+                elif wrench is not None:
+                    faults = self._take(1)
+                    if faults is None:
+                        self._on_wrench_raw(wrench[0])
+                        wrench, allocated = None, allocated + 1
+                elif faults is not None:
+                    wrench = self._take(0)
+                    if wrench is None:
+                        self._apply_taken(faults[0])
+                        faults = None
+                elif allocated > DRAIN_MAX:
                     break
-                taken = self._take(0)
-                if taken is None:
-                    break
-                msg, info = taken
-                drained += 1
-                if held is None:
-                    held = self._take(1)
+                else:
+                    wrench = self._take(0)
+                    if wrench is None:
+                        faults = self._take(1)
+                        if faults is None:
+                            break
         finally:
             self._release_outputs()
             self._held_outputs = None
-        if held is not None:
-            self._on_faults(held[0])
         self._prepare_ahead()
+        return allocated
+
+    def _apply_taken(self, raw):
+        """Put a fault message of ``_drain`` in force, the outputs held before it released."""
+        # The outputs of the wrenches before a fault message go out before its echo, as
+        # without batch_outputs.
+        self._release_outputs()
+        self._on_faults(raw)
 
     def _prepare_ahead(self):
         """Idle work once everything of a wake-up is published (HybridAllocator.prepare).
@@ -510,12 +536,15 @@ class HybridAllocatorNode(Node):
                 self._forces_pub.get_subscription_count() > 0)
         return cached
 
-    def _on_faults_alone(self, msg):
-        """Take a fault message that came in a wake-up of its own, then do the idle work."""
+    def _on_faults_alone(self, msg, info):
+        """Take a fault message the executor delivered, and what is queued behind it (_drain).
+
+        Timed when it came alone (nothing else queued): all the node's time on it, the idle
+        work after it included (``record_fault_message``).
+        """
         start = time.perf_counter()
-        self._on_faults(msg)
-        self._prepare_ahead()
-        self._stats.record_fault_message(time.perf_counter() - start)
+        if self._drain(None, (msg, info)) == 0:
+            self._stats.record_fault_message(time.perf_counter() - start)
 
     def _on_faults(self, raw):
         """Put a thruster_faults message (CDR bytes) in force, or reject it; echo the state."""
