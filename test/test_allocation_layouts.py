@@ -2087,6 +2087,62 @@ def test_prepare_allocates_no_tau_but_the_last_one():
                                                   mode='truncation').allocate(inside).u)
 
 
+@pytest.mark.parametrize('n', [4, 6])
+def test_prepare_after_a_fault_change_certifies_the_last_pattern_in_the_new_state(n, monkeypatch):
+    """A fault estimate's small change of s_i: prepare() re-warms with the last call's pattern.
+
+    The tau of the last call is allocated again in the new state starting from its pattern (the
+    same thrusters alive), which mostly still holds: one certificate, no full solve. Where it
+    fails (a large change) the full path at once, no search around it; a thruster lost or
+    back: the full path. Every warm start prepare() leaves, and every next call, is a fresh
+    allocator's answer in that state. Fails if prepare() solves from scratch after every
+    change (no pattern carried), or searches around a carried pattern that failed.
+    """
+    from hybrid_allocator_ros.allocation.geometry import DEAD_BOUND
+    from hybrid_allocator_ros.allocation.solver import FaultState
+    rng = np.random.default_rng(269 + n)
+    B, u_min = layout(n, rng)
+    W_v = [1.0, 0.3, 2.0]
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v)
+    calls = {'solve': 0, '_search': 0}
+    for name in calls:
+        def counted(self, *args, _name=name, _f=getattr(FaultState, name)):
+            calls[_name] += 1
+            return _f(self, *args)
+        monkeypatch.setattr(FaultState, name, counted)
+    taus = smooth_trajectory(B, 240, 0.02, (0.7, 0.5, 0.3))
+    s = np.full(n, 0.8)
+    kinds = {'drift': [0, 0], 'jump': [0, 0], 'lost': [0, 0]}
+    for k, tau in enumerate(taus):
+        kind = 'lost' if k % 40 == 39 else 'jump' if k % 10 == 9 else 'drift'
+        if kind == 'lost':
+            s = np.full(n, 0.8)
+            s[k % n] = 0.0 if s.min() > 0 else 0.8
+        elif kind == 'jump':
+            s = rng.uniform(0.3, 1.0, n)
+        else:
+            s = np.clip(np.where(s > 0, s + rng.normal(0.0, 0.005, n), 0.0), 0.0, 1.0)
+        alloc.set_fault_bounds(s)
+        calls['solve'] = calls['_search'] = 0
+        alloc.prepare()
+        kinds[kind][0] += 1
+        kinds[kind][1] += calls['solve'] == 0
+        if kind != 'drift' and calls['solve']:
+            assert calls['_search'] == 0, (k, kind)
+        if kind == 'lost':
+            assert calls['solve'] == 1, k
+        fresh = HybridAllocator(B=B, u_min=u_min, W_v=W_v, fault_bounds=s, warm_start=False)
+        want = fresh.allocate(taus[k - 1] if k else np.zeros(3))
+        np.testing.assert_allclose(alloc._warm[0], want.u[s > DEAD_BOUND], atol=1e-9)
+        got = alloc.allocate(tau)
+        want = fresh.allocate(tau)
+        np.testing.assert_allclose(got.u, want.u, atol=1e-9)
+        assert got.setpoints.tolist() == want.setpoints.tolist()
+        alloc.prepare()
+    # Nearly every small change keeps the pattern (solve never called).
+    assert kinds['drift'][1] >= 0.9 * kinds['drift'][0], kinds
+
+
 def test_prepare_with_no_budget_builds_nothing():
     """prepare(max_patterns=0) builds no rows (at most its budget), and leaves the rest to later.
 

@@ -38,6 +38,10 @@ TAU_FAR = 1e6
 #: prepare() once per wake-up, so a fault estimate replaced within a few wrenches (100 Hz
 #: beside wrenches at up to ~1 kHz) never pays for them, a fault that stays does once.
 SETS_AFTER = 16
+#: The tau of a warm start carried into a new fault state (prepare()): it was never certified
+#: there, so should it fail, FaultState.warm_step takes it for a jump (the full path at once,
+#: no search around it).
+_FAR_TAU = (math.inf, math.inf, math.inf)
 
 
 class AllocationResult:
@@ -193,8 +197,9 @@ class HybridAllocator:
         self._set_output(directions, reverse_ratio, thrust_exponent, full_scale)
         self._states = OrderedDict()
         self._warm = None
-        # The tau prepare() allocates to start warm (see there): at first, the vehicle at rest.
-        self._carry = (0.0, 0.0, 0.0)
+        # What prepare() allocates to start warm (see there): (tau, its pattern: (alive
+        # thrusters, warm start) or None); at first, the vehicle at rest.
+        self._carry = ((0.0, 0.0, 0.0), None)
         # The warm call's tau at the last prepare(): with the next one, tau's motion (there).
         self._last_tau = None
         # (warm start, the pattern certified one call ahead): prepare()'s hint (see there).
@@ -290,10 +295,10 @@ class HybridAllocator:
         else:
             self._states.move_to_end(key)
         if self._state is not state:
-            # The warm start belongs to the state it was certified in; its tau is kept for
-            # prepare(), which allocates it again in the new state (see there).
+            # The warm start belongs to the state it was certified in; its tau and pattern are
+            # kept for prepare(), which allocates that tau again in the new state (see there).
             if self._warm is not None:
-                self._carry = self._warm[6:]
+                self._carry = (self._warm[6:], (self._state.alive, self._warm))
             self._warm = self._hint = None
             # A state that stayed (SETS_AFTER prepare() calls or more: a fault that came and
             # stays) is followed by another that will: its free sets are computed now. After
@@ -399,8 +404,15 @@ class HybridAllocator:
                 return 0
             st = self._state
             before = st.rows_built()
+            tau, pattern = carry
+            if pattern is not None and pattern[0] == st.alive:
+                # The same thrusters alive: its pattern is the warm start, certified in this
+                # state by the call's own certificates, a step where s_i moved a little; the
+                # rows of the old state are not this one's.
+                old = pattern[1]
+                self._warm = (None, old[1], old[2], old[3], None, old[5]) + _FAR_TAU
             d0, d1, d2 = self._row_scale
-            self.allocate((carry[0] / d0, carry[1] / d1, carry[2] / d2))
+            self.allocate((tau[0] / d0, tau[1] / d1, tau[2] / d2))
             built = st.rows_built() - before
             warm = self._warm
             if warm is None:
