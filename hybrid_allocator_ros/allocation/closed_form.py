@@ -108,7 +108,11 @@ def _matvec(M, x):
 
 
 def _vecmat(x, M):
-    return [x[0] * M[0][c] + x[1] * M[1][c] + x[2] * M[2][c] for c in range(3)]
+    # Unrolled (a fault state's build calls it per thruster): x0 M0c + x1 M1c + x2 M2c.
+    x0, x1, x2 = x
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = M
+    return [x0 * a0 + x1 * b0 + x2 * c0, x0 * a1 + x1 * b1 + x2 * c1,
+            x0 * a2 + x1 * b2 + x2 * c2]
 
 
 def free_set_maps(free, cols, w, absQ):
@@ -134,21 +138,29 @@ def free_set_maps(free, cols, w, absQ):
         m12 += b1 * b2 * iw
         m22 += b2 * b2 * iw
     Mi = inv3([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
-    K = {j: [x / w[j] for x in _vecmat(cols[j], Mi)] for j in free}
-    EK = [[-x for x in row] for row in Mi]
-    EKa = [[abs(x) for x in row] for row in Mi]
-    Ka = {j: [abs(x) for x in K[j]] for j in free}
-    QBKa = _residual_magnitude(free, cols, Ka, absQ)
+    K, Ka = {}, {}
+    for j in free:
+        k0, k1, k2 = _vecmat(cols[j], Mi)
+        wj = w[j]
+        k0, k1, k2 = k0 / wj, k1 / wj, k2 / wj
+        K[j] = [k0, k1, k2]
+        Ka[j] = [abs(k0), abs(k1), abs(k2)]
     G, Ga, M, Ma = {}, {}, {}, {}
-    for i in range(n):
-        if i in K:
-            continue
-        b = cols[i]
-        ab = [abs(x) for x in b]
-        Ga[i] = _vecmat(ab, QBKa)
-        G[i] = [0.0, 0.0, 0.0]
-        Ma[i] = ma = _vecmat(ab, EKa)
-        M[i] = _clean(_vecmat(b, EK), ma)
+    # With every thruster free (the pseudoinverse's set: each new fault state's first) there
+    # is no other row to fill.
+    if len(K) < n:
+        EK = [[-x for x in row] for row in Mi]
+        EKa = [[abs(x) for x in row] for row in Mi]
+        QBKa = _residual_magnitude(free, cols, Ka, absQ)
+        for i in range(n):
+            if i in K:
+                continue
+            b = cols[i]
+            ab = [abs(x) for x in b]
+            Ga[i] = _vecmat(ab, QBKa)
+            G[i] = [0.0, 0.0, 0.0]
+            Ma[i] = ma = _vecmat(ab, EKa)
+            M[i] = _clean(_vecmat(b, EK), ma)
     for j in free:
         K[j] = _clean(K[j], Ka[j])
     return K, Ka, G, Ga, M, Ma
@@ -173,8 +185,11 @@ def _clean(row, mag):
     (The paper's B gives exact zeros that come out as 1e-17; kept, they would only carry noise
     into the sign tests.)
     """
-    cut = _ROUNDOFF * max(mag)
-    return [0.0 if abs(x) <= cut else x for x in row]
+    m0, m1, m2 = mag
+    cut = _ROUNDOFF * max(m0, m1, m2)
+    x0, x1, x2 = row
+    return [0.0 if abs(x0) <= cut else x0, 0.0 if abs(x1) <= cut else x1,
+            0.0 if abs(x2) <= cut else x2]
 
 
 def ls_set_maps(free, cols, Q, absQ):
