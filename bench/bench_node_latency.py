@@ -17,9 +17,14 @@ second publisher in this process sends thruster_faults (Float64MultiArray, relia
 transient local like every fault publisher: messages.LATCHED_QOS) at HZ during every slice,
 each message fresh s_i in [0.3, 1] from a seeded RNG, on a timer started with the wrenches'
 (at equal rates a fault message goes out beside every wrench, as from a detector in the
-controller's cycle: the wrench may wait for it). The relay has no fault input and
+controller's cycle: the wrench may wait for it, and the node takes both in one wake-up).
+``--fault-offset F`` starts that timer F of its period later: 0.5 puts each fault message
+halfway between two wrenches, in an executor wake-up of its own, as from a detector on a
+clock of its own. The relay has no fault input and
 ignores them; a third row, node0, is the same node process in slices of their own with the
-stream paused (the last state stays in force), the baseline of what the stream costs it. Per
+stream paused (the last state stays in force), the baseline of what the stream costs it,
+printed in % of a core (issue 9's target: < 5 % at 100 Hz) and as a share of the relay's
+CPU at the same rate (which scales with the machine as the stream's does). Per
 rate the node's /diagnostics are read before and after: fault-state changes and their cost,
 allocations (what reached the allocator) against wrenches sent and setpoints received.
 
@@ -39,6 +44,7 @@ latency, from the earliest send, is an upper bound).
     python bench/bench_node_latency.py --duration 5 --rates 100 500
     python bench/bench_node_latency.py --rates 500 --fault-rate 1000   # issue 9's scenario
     python bench/bench_node_latency.py --rates 100 --fault-rate 100
+    python bench/bench_node_latency.py --rates 100 --fault-rate 100 --fault-offset 0.5
 """
 
 import argparse
@@ -284,13 +290,15 @@ class FaultStream:
     """The fault detector's side: fresh s_i for every message, and when each was sent.
 
     ``states[k]`` and ``sent[k]`` (perf_counter) of message k, over all slices of one target:
-    the node keeps the last state in force from one slice to the next.
+    the node keeps the last state in force from one slice to the next. ``offset``: where in
+    the wrenches' cycle the messages go out, in periods of the stream (``--fault-offset``).
     """
 
-    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW):
+    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW, offset=0.0):
         """Seed the RNG; nothing is drawn yet."""
         self.n = n
         self.low = low
+        self.offset = offset
         self.rng = np.random.default_rng(seed)
         self.states = []
         self.sent = []
@@ -368,7 +376,8 @@ class Driver:
     def drive(self, taus, rate, seconds, fault_rate=0.0):
         """Publish ``rate`` wrenches a second for ``seconds``; return (send times, keys).
 
-        With ``fault_rate`` a second timer publishes the fault stream meanwhile.
+        With ``fault_rate`` a second timer publishes the fault stream meanwhile, started
+        the stream's offset (a share of its period) after the wrenches' timer.
         """
         n = int(round(rate * seconds))
         sends = np.empty(n)
@@ -404,8 +413,16 @@ class Driver:
             self.fault_pub.publish(payload[0])
             payload[0] = stream.next_payload()
 
+        def start_faults():
+            starter.cancel()
+            if not done.done():
+                timers.append(self.node.create_timer(1.0 / fault_rate, fault_tick))
+
         timers.append(self.node.create_timer(1.0 / rate, tick))
-        if fault_rate > 0:
+        if fault_rate > 0 and stream.offset > 0:
+            starter = self.node.create_timer(stream.offset / fault_rate, start_faults)
+            timers.append(starter)
+        elif fault_rate > 0:
             timers.append(self.node.create_timer(1.0 / fault_rate, fault_tick))
         self.executor.spin_until_future_complete(done, timeout_sec=seconds * 3 + 5)
         for t in timers:
@@ -599,6 +616,10 @@ def main(argv=None):
     parser.add_argument('--fault-rate', type=float, default=0.0, metavar='HZ',
                         help='thruster_faults messages a second, fresh s_i in [0.3, 1] each '
                         '(default 0: none); adds the row node0, the node with them paused')
+    parser.add_argument('--fault-offset', type=float, default=0.0, metavar='F',
+                        help='the fault messages go out F of their period after the wrenches '
+                        '(0 <= F < 1; default 0: beside them, as from a detector in the '
+                        "controller's cycle; 0.5: halfway between, each in a wake-up of its own)")
     parser.add_argument('--commands', type=int, default=64,
                         help='distinct commands cycled through (default 64)')
     parser.add_argument('--json', help='also write the figures to this file')
@@ -609,6 +630,8 @@ def main(argv=None):
         return run_relay()
     if args.fault_rate < 0:
         parser.error('--fault-rate must be >= 0')
+    if not 0.0 <= args.fault_offset < 1.0:
+        parser.error('--fault-offset must be in [0, 1)')
     os.makedirs(args.log_dir, exist_ok=True)
     # The relay in the caller's domain (else a private one), the node in a private domain of its
     # own, held until this process exits (domain + 100 could exceed the 0..101 Fast DDS allows).
@@ -624,7 +647,8 @@ def main(argv=None):
           f'{node_domain} (node); {args.duration:g} s per rate and target in '
           f'{args.segments} alternating slices'
           + (f'; thruster_faults at {fr:g} Hz, s_i in [{FAULT_LOW:g}, 1] (seed {FAULT_SEED}), '
-             'node0 = the node with them paused' if fr else ''), flush=True)
+             f'{args.fault_offset:g} of a period after the wrenches, node0 = the node with '
+             'them paused' if fr else ''), flush=True)
     header = (f'{"target":<6} {"rate":>6} {"sent":>6} {"drops":>5} {"p50 ms":>7} '
               f'{"p99 ms":>7} {"max ms":>7} {"CPU %":>6} {"RSS MiB":>8} {"dRSS KiB":>8}')
     print(header, flush=True)
@@ -634,9 +658,9 @@ def main(argv=None):
     try:
         # Both drivers publish the same stream (the relay's to nobody): the same harness load.
         relay = Target('relay', domain_id, args.log_dir, lambda key, k: relay_answers[key],
-                       FaultStream() if fr else None)
+                       FaultStream(offset=args.fault_offset) if fr else None)
         targets.append(relay)
-        stream = FaultStream() if fr else None
+        stream = FaultStream(offset=args.fault_offset) if fr else None
         node = Target('node', node_domain, args.log_dir,
                       NodeModel(taus, stream.states if fr else []), stream)
         targets.append(node)
@@ -687,7 +711,10 @@ def fault_report(rates, results, diags, fault_rate):
         node = next(r for r in results if r['target'] == 'node' and r['rate_hz'] == rate)
         node0 = next(r for r in results if r['target'] == 'node0' and r['rate_hz'] == rate)
         cost = node['cpu_percent'] - node0['cpu_percent']
-        line = f'  {rate:>6g} Hz: CPU {cost:+.1f} % of a core'
+        relay = next(r for r in results if r['target'] == 'relay' and r['rate_hz'] == rate)
+        # The relay's own CPU at this rate scales with the machine as the stream's does.
+        line = (f'  {rate:>6g} Hz: CPU {cost:+.1f} % of a core '
+                f'({cost / max(relay["cpu_percent"], 1e-9):.2f} of the relay\'s)')
         if fault_rate <= FAULT_CPU_TARGET_RATE:
             met = cost < FAULT_CPU_TARGET
             ok = ok and met

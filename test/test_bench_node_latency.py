@@ -157,3 +157,13 @@ def test_node_model_keeps_the_state_before_a_refused_one():
         assert model(key, 0) == tuple(bench.HybridAllocator(fault_bounds=states[0]).allocate(
             taus[key]).setpoints_list)
     assert any(model(key, 0) != model(key, 2) for key in range(8))
+
+
+@pytest.mark.parametrize('argv', [['--fault-offset', '1.0'], ['--fault-offset', '-0.1'],
+                                  ['--fault-rate', '-1']])
+def test_an_offset_or_rate_out_of_range_is_a_usage_error(argv, capsys):
+    """--fault-offset outside [0, 1) or a negative --fault-rate: exit 2 before any DDS."""
+    with pytest.raises(SystemExit) as exc:
+        bench.main(argv)
+    assert exc.value.code == 2
+    assert '--fault-' in capsys.readouterr().err

@@ -378,7 +378,10 @@ class HybridAllocator:
         With no warm start, after a change of fault state (which drops it), the last call's
         tau is first allocated again in the new state (before the first call: tau = 0), so
         that the next call starts warm, from rows already built, instead of with the full
-        solve (two to seven first uses, 25-80 us). Results are the same with or without it,
+        solve (two to seven first uses, 25-80 us). With the same thrusters alive it starts
+        from the last call's pattern: where s_i moved a little (a fault estimate) that is one
+        certificate in the new state, not the full solve; a pattern that no longer holds goes
+        to the full solve at once, no search around it. Results are the same with or without it,
         to round-off: a warm start only chooses where the exact certification starts, but
         where the cold call would end in the exhaustive step (SVD rows) the warm one may
         certify with the closed form's rows, which differ in the last bits (u up to 1.5e-14
