@@ -20,7 +20,10 @@ each message fresh s_i in [0.3, 1] from a seeded RNG, on a timer started with th
 controller's cycle: the wrench may wait for it, and the node takes both in one wake-up).
 ``--fault-offset F`` starts that timer F of its period later: 0.5 puts each fault message
 halfway between two wrenches, in an executor wake-up of its own, as from a detector on a
-clock of its own. The relay has no fault input and
+clock of its own. ``--fault-same`` sends the first state drawn in every message: the node
+changes no state, so node − node0 is what the messages alone cost it (wake-ups, the take,
+the parse, the echo; "faults behind" then means nothing: any message's state reproduces an
+answer). The relay has no fault input and
 ignores them; a third row, node0, is the same node process in slices of their own with the
 stream paused (the last state stays in force), the baseline of what the stream costs it,
 printed in % of a core (issue 9's target: < 5 % at 100 Hz) and as a share of the relay's
@@ -291,21 +294,24 @@ class FaultStream:
 
     ``states[k]`` and ``sent[k]`` (perf_counter) of message k, over all slices of one target:
     the node keeps the last state in force from one slice to the next. ``offset``: where in
-    the wrenches' cycle the messages go out, in periods of the stream (``--fault-offset``).
+    the wrenches' cycle the messages go out, in periods of the stream (``--fault-offset``);
+    ``same``: every message carries the first state drawn (``--fault-same``).
     """
 
-    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW, offset=0.0):
+    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW, offset=0.0, same=False):
         """Seed the RNG; nothing is drawn yet."""
         self.n = n
         self.low = low
         self.offset = offset
+        self.same = same
         self.rng = np.random.default_rng(seed)
         self.states = []
         self.sent = []
 
     def next_payload(self):
         """Draw the next state and return its message as CDR bytes (recorded when sent)."""
-        s = self.rng.uniform(self.low, 1.0, self.n)
+        s = self.states[0] if self.same and self.states else \
+            self.rng.uniform(self.low, 1.0, self.n)
         self.states.append(s)
         return ros_messages.thruster_array_cdr(s.tolist())
 
@@ -620,6 +626,9 @@ def main(argv=None):
                         help='the fault messages go out F of their period after the wrenches '
                         '(0 <= F < 1; default 0: beside them, as from a detector in the '
                         "controller's cycle; 0.5: halfway between, each in a wake-up of its own)")
+    parser.add_argument('--fault-same', action='store_true',
+                        help='every fault message the same s_i: the node changes no state, '
+                        'so node - node0 is what the messages alone cost it')
     parser.add_argument('--commands', type=int, default=64,
                         help='distinct commands cycled through (default 64)')
     parser.add_argument('--json', help='also write the figures to this file')
@@ -647,8 +656,9 @@ def main(argv=None):
           f'{node_domain} (node); {args.duration:g} s per rate and target in '
           f'{args.segments} alternating slices'
           + (f'; thruster_faults at {fr:g} Hz, s_i in [{FAULT_LOW:g}, 1] (seed {FAULT_SEED}), '
-             f'{args.fault_offset:g} of a period after the wrenches, node0 = the node with '
-             'them paused' if fr else ''), flush=True)
+             f'{args.fault_offset:g} of a period after the wrenches'
+             + (', all the same state' if args.fault_same else '')
+             + ', node0 = the node with them paused' if fr else ''), flush=True)
     header = (f'{"target":<6} {"rate":>6} {"sent":>6} {"drops":>5} {"p50 ms":>7} '
               f'{"p99 ms":>7} {"max ms":>7} {"CPU %":>6} {"RSS MiB":>8} {"dRSS KiB":>8}')
     print(header, flush=True)
@@ -658,9 +668,9 @@ def main(argv=None):
     try:
         # Both drivers publish the same stream (the relay's to nobody): the same harness load.
         relay = Target('relay', domain_id, args.log_dir, lambda key, k: relay_answers[key],
-                       FaultStream(offset=args.fault_offset) if fr else None)
+                       FaultStream(offset=args.fault_offset, same=args.fault_same) if fr else None)
         targets.append(relay)
-        stream = FaultStream(offset=args.fault_offset) if fr else None
+        stream = FaultStream(offset=args.fault_offset, same=args.fault_same) if fr else None
         node = Target('node', node_domain, args.log_dir,
                       NodeModel(taus, stream.states if fr else []), stream)
         targets.append(node)
@@ -716,10 +726,13 @@ def fault_report(rates, results, diags, fault_rate):
         line = (f'  {rate:>6g} Hz: CPU {cost:+.1f} % of a core '
                 f'({cost / max(relay["cpu_percent"], 1e-9):.2f} of the relay\'s)')
         if fault_rate <= FAULT_CPU_TARGET_RATE:
-            met = cost < FAULT_CPU_TARGET
+            # A node that dropped wrenches did less work than it was given: no verdict.
+            answered = not (node['drops'] or node0['drops'])
+            met = answered and cost < FAULT_CPU_TARGET
             ok = ok and met
-            line += (f' ({"meets" if met else "misses"} issue 9\'s < {FAULT_CPU_TARGET:g} % '
-                     f'for {FAULT_CPU_TARGET_RATE:g} Hz)')
+            verdict = ('meets' if met else 'misses') if answered else 'not judged: drops'
+            line += f' ({verdict} issue 9\'s < {FAULT_CPU_TARGET:g} % for ' \
+                f'{FAULT_CPU_TARGET_RATE:g} Hz)'
         if node['unknown'] or node0['unknown']:
             line += ', answers that match no wrench: no latency ratios'
             ok = False

@@ -167,3 +167,31 @@ def test_an_offset_or_rate_out_of_range_is_a_usage_error(argv, capsys):
         bench.main(argv)
     assert exc.value.code == 2
     assert '--fault-' in capsys.readouterr().err
+
+
+def _rows(cost, node_drops=0):
+    """Return results of one rate (100 Hz): relay 10 %, node0 10 %, node 10 % + ``cost``."""
+    def row(target, cpu, drops=0):
+        return {'target': target, 'rate_hz': 100.0, 'cpu_percent': cpu, 'drops': drops,
+                'unknown': 0, 'p50_ms': 1.0, 'p99_ms': 2.0, 'faults_behind_p99': 0.0,
+                'faults_behind_max': 0}
+    return [row('relay', 10.0), row('node', 10.0 + cost, node_drops), row('node0', 10.0)]
+
+
+DIAG = {'wrenches_sent': 2000, 'allocations': 2000, 'answers_received': 2000,
+        'faults_sent': 2000, 'fault_state_changes': 2000, 'fault_state_ms_total': 400.0,
+        'fault_state_ms_last': 0.2, 'fault_state_ms_max_since_start': 1.0,
+        'fault_messages': 100, 'fault_message_ms_total': 40.0, 'rejected_wrench': 0,
+        'rejected_faults': 0, 'internal_errors': 0}
+
+
+@pytest.mark.parametrize('cost, drops, verdict, ok', [
+    (3.0, 0, 'meets', True), (6.0, 0, 'misses', False),
+    # Answering nothing costs nothing: a node that dropped wrenches gets no verdict.
+    (0.1, 2000, 'not judged: drops', False)])
+def test_the_fault_cpu_verdict(cost, drops, verdict, ok, capsys):
+    """fault_report: the stream's cost against issue 9's target, and as a share of the relay's."""
+    assert bench.fault_report([100.0], _rows(cost, drops), {100.0: DIAG}, 100.0) is ok
+    out = capsys.readouterr().out
+    assert f'({verdict} issue 9' in out
+    assert f'{cost / 10.0:.2f} of the relay' in out
