@@ -2143,6 +2143,35 @@ def test_prepare_after_a_fault_change_certifies_the_last_pattern_in_the_new_stat
     assert kinds['drift'][1] >= 0.9 * kinds['drift'][0], kinds
 
 
+@pytest.mark.parametrize('mode', MODES)
+def test_a_carried_pattern_that_fails_hands_solve_a_usable_warm_start(mode, monkeypatch):
+    """The pattern carried into a new state brings its u: solve's eq. 16 iteration starts there.
+
+    With no active-set steps (PDAS_STEPS = 0) every solve goes on to the fixed-point
+    iteration, from the warm start's u where there is one (the approximate modes pass it
+    whatever the side). Fails if the carried warm start has no u (TypeError in prepare()).
+    Every answer is a fresh allocator's in its state.
+    """
+    from hybrid_allocator_ros.allocation.solver import FaultState
+    monkeypatch.setattr(FaultState, 'PDAS_STEPS', 0)
+    rng = np.random.default_rng(271)
+    B, u_min = layout(5, rng)
+    W_v = [1.0, 0.3, 2.0]
+    alloc = HybridAllocator(B=B, u_min=u_min, W_v=W_v, mode=mode)
+    ext = np.abs(B).sum(axis=1)
+    for _ in range(30):
+        s = rng.uniform(0.3, 1.0, 5)
+        alloc.set_fault_bounds(s)
+        alloc.prepare()
+        tau = rng.uniform(-1.5, 1.5, 3) * ext
+        got = alloc.allocate(tau)
+        alloc.prepare()
+        want = HybridAllocator(B=B, u_min=u_min, W_v=W_v, mode=mode, fault_bounds=s,
+                               warm_start=False).allocate(tau)
+        np.testing.assert_allclose(got.u, want.u, atol=1e-9)
+        assert got.setpoints.tolist() == want.setpoints.tolist()
+
+
 def test_prepare_with_no_budget_builds_nothing():
     """prepare(max_patterns=0) builds no rows (at most its budget), and leaves the rest to later.
 

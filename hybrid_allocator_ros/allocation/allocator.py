@@ -411,9 +411,10 @@ class HybridAllocator:
             if pattern is not None and pattern[0] == st.alive:
                 # The same thrusters alive: its pattern is the warm start, certified in this
                 # state by the call's own certificates, a step where s_i moved a little; the
-                # rows of the old state are not this one's.
+                # rows of the old state are not this one's. Its u stays: where solve() goes on
+                # to the fixed-point iteration (eq. 16) that is only where it starts.
                 old = pattern[1]
-                self._warm = (None, old[1], old[2], old[3], None, old[5]) + _FAR_TAU
+                self._warm = (old[0], old[1], old[2], old[3], None, old[5]) + _FAR_TAU
             d0, d1, d2 = self._row_scale
             self.allocate((tau[0] / d0, tau[1] / d1, tau[2] / d2))
             built = st.rows_built() - before
