@@ -8,7 +8,9 @@ every mode, from three starts (``STARTS``), compiled and not: 'warm', after a ca
 |tau| away; 'ahead', the same after one more as far before it and the idle work a node does
 (``HybridAllocator.prepare``, its fault state settled), which then certifies the pattern one
 call ahead (tau's motion extrapolated: on tau, or 1e-12..1e-5 of |tau| off it) and has the
-call try it first (the hint); 'cold', warm start off. Every
+call try it first (the hint); 'carried', the call before in another fault state with the same
+thrusters alive (each live s_i moved by up to 5 %, as a fault estimate moves it), then the
+change and ``prepare()``, which re-warms from that call's pattern; 'cold', warm start off. Every
 least-squares call, and every call with tau on dPhi or moved into a facet, is checked against
 the reference: u within ``OFF`` of the bounds' span, else its residual |W_v (B u - tau)| and
 cost no worse than the reference's beyond round-off; its setpoints are compared with the
@@ -21,7 +23,8 @@ can stop short), ``tied`` when the two residuals are within round-off and u is n
 one of the two stages (which pattern is the optimum is then beyond double precision), else
 ``off``, and listed; a call whose reference is not finite (BVLS can fail) is
 ``reference_failed``, listed and not checked; ``hinted`` counts the 'ahead' calls whose
-pattern the hint named (checked like any other). Exit codes: 0 no call off; 1 a call off; 2 an
+pattern the hint named, ``carried`` the 'carried' calls whose re-warm kept the pattern of the
+call before (both checked like any other). Exit codes: 0 no call off; 1 a call off; 2 an
 allocator error that is not a refusal (listed), or nothing checked.
 """
 
@@ -36,7 +39,7 @@ import numpy as np
 #: A call is off when max |u - u_ref| exceeds this share of a thruster's span.
 OFF = 1e-6
 #: How each case is started (see the module docstring).
-STARTS = ('warm', 'ahead', 'cold')
+STARTS = ('warm', 'ahead', 'carried', 'cold')
 
 
 def draw(seed):
@@ -80,14 +83,16 @@ def draw(seed):
     # The 'ahead' start's extrapolation misses tau by this (drawn last: the rest is as before).
     miss = rng.normal(size=3) * np.linalg.norm(tau) * (
         0.0 if rng.random() < 0.3 else 10 ** rng.uniform(-12, -5))
+    # The 'carried' start's fault state before (drawn last too).
+    s_before = np.where(s > 0, np.minimum(s * rng.uniform(0.95, 1.05, n), 1.0), 0.0)
     return {'B': B, 'lo': lo, 'hi': hi, 's': s, 'W_v': W_v, 'tau': tau, 'before': before,
-            'inside': inside, 'miss': miss}
+            'inside': inside, 'miss': miss, 's_before': s_before}
 
 
 def run(first, last, out=print):
     """Fuzz seeds first..last-1; return (exit code, counts)."""
     counts = dict.fromkeys(('calls', 'refused', 'errors', 'reference_failed', 'checked', 'off',
-                            'reference_worse', 'tied', 'setpoints_off', 'hinted'), 0)
+                            'reference_worse', 'tied', 'setpoints_off', 'hinted', 'carried'), 0)
     for seed in range(first, last):
         c = draw(seed)
         ref = None
@@ -101,20 +106,36 @@ def run(first, last, out=print):
                 except ValueError:
                     counts['refused'] += 1      # a reason given: conditioning beyond the limits
                     continue
+                if warm == 'carried':
+                    try:
+                        alloc.set_fault_bounds(c['s_before'])
+                    except ValueError:
+                        counts['refused'] += 1  # the state before, beyond the limits
+                        continue
                 try:
                     hint = None
+                    if warm == 'carried':
+                        alloc.allocate(c['before'])
+                        kept = alloc._warm
+                        alloc.set_fault_bounds(c['s'])
+                        alloc.prepare()
+                        if kept is not None and alloc._warm is not None and \
+                                alloc._warm[1] == kept[1]:
+                            counts['carried'] += 1  # re-warmed from the pattern before
+                        result = alloc.allocate(c['tau'])
                     if warm == 'ahead':
                         # tau's motion extrapolated from the two calls before lands on tau,
                         # or misses it by up to 1e-5 of |tau| ('miss').
                         alloc.allocate(2 * c['before'] - c['tau'] - c['miss'])
                         for _ in range(SETS_AFTER):
                             alloc.prepare()
-                    if warm != 'cold':
+                    if warm in ('warm', 'ahead'):
                         alloc.allocate(c['before'])
                     if warm == 'ahead':
                         alloc.prepare()
                         hint = alloc._hint
-                    result = alloc.allocate(c['tau'])
+                    if warm != 'carried':
+                        result = alloc.allocate(c['tau'])
                     if hint is not None and alloc._warm is not None and \
                             alloc._warm[1] == hint[1][0]:
                         counts['hinted'] += 1   # certified by the hint's pattern

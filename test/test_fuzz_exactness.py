@@ -15,8 +15,10 @@ def test_a_short_run_agrees_and_counts_what_it_checked():
     code, counts = fuzz_exactness.run(0, 40, out=lines.append)
     assert code == 0, lines
     assert counts['calls'] == 40 * len(fuzz_exactness.MODES) * len(fuzz_exactness.STARTS)
-    # The 'ahead' start reaches tau's pattern through prepare()'s hint in some calls.
+    # The 'ahead' start reaches tau's pattern through prepare()'s hint in some calls, the
+    # 'carried' one re-warms from the pattern before a fault change.
     assert counts['hinted'] > 0
+    assert counts['carried'] > 0
     assert counts['errors'] == 0 and counts['off'] == 0 and counts['setpoints_off'] == 0
     # Least squares always, the other modes where tau is in Phi: never a silent pass.
     assert counts['checked'] >= (counts['calls'] - counts['refused']) // 3
