@@ -731,7 +731,7 @@ def fault_report(rates, results, diags, fault_rate):
             met = answered and cost < FAULT_CPU_TARGET
             ok = ok and met
             verdict = ('meets' if met else 'misses') if answered else 'not judged: drops'
-            line += f' ({verdict} issue 9\'s < {FAULT_CPU_TARGET:g} % for ' \
+            line += f" ({verdict} issue 9's < {FAULT_CPU_TARGET:g} % for " \
                 f'{FAULT_CPU_TARGET_RATE:g} Hz)'
         if node['unknown'] or node0['unknown']:
             line += ', answers that match no wrench: no latency ratios'
