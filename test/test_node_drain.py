@@ -8,10 +8,12 @@ by hand (the paper's X thrusters) and from numpy's pseudoinverse, not from the c
 
 import math
 import time
+import types
 
 from geometry_msgs.msg import Wrench
 from hybrid_allocator_ros.allocation import DEFAULT_B
 from hybrid_allocator_ros.node import allocator_node as node_module
+from hybrid_allocator_ros.node import messages as ros_messages
 import numpy as np
 import pytest
 import rclpy
@@ -252,7 +254,7 @@ def test_a_fault_message_delivered_first_takes_the_wrenches_queued_around_it(rig
     rig.send([('wrench', a), ('faults', [0.0, 1.0, 1.0, 1.0]), ('wrench', b)])
     raw, info = node._takers[1]()
     node._on_faults_alone(raw, info)
-    assert node.allocations == 2 and node.wakeups == 0
+    assert node.allocations == 2
     assert node._stats.fault_messages == 0
     assert rig.spin_client_until(lambda: len(rig.setpoints) >= 2 and rig.in_force)
     rig.client_exec.spin_once(timeout_sec=0.2)
@@ -266,6 +268,193 @@ def test_a_fault_message_delivered_first_takes_the_wrenches_queued_around_it(rig
     node._on_faults_alone(raw, info)
     assert node.allocations == 2 and node._stats.fault_messages == 1
     assert node._takers[0]() is None and node._takers[1]() is None
+
+
+class Queues:
+    """Two queues in reception order that stand in for the subscriptions' takes (no DDS)."""
+
+    def __init__(self, kinds):
+        """Queue ``kinds`` (0 wrench, 1 fault message) received in this order, 1 ms apart."""
+        self.queues = ([], [])
+        rng = np.random.default_rng(7)
+        for t, kind in enumerate(kinds, 1):
+            raw = (ros_messages.wrench_cdr(*rng.uniform(-0.2, 0.2, 2), 0.0, 0.0, 0.0,
+                                           rng.uniform(-0.2, 0.2)) if kind == 0 else
+                   ros_messages.thruster_array_cdr(rng.uniform(0.3, 1.0, 4).tolist()))
+            self.queues[kind].append((raw, {'received_timestamp': t * 1_000_000}))
+        self.takers = tuple(self._taker(q) for q in self.queues)
+
+    @staticmethod
+    def _taker(queue):
+        return lambda: queue.pop(0) if queue else None
+
+    def left(self):
+        """Return how many messages are still queued."""
+        return len(self.queues[0]) + len(self.queues[1])
+
+
+@pytest.mark.parametrize('kinds, first', [([1] * 200, 1), ([0, 1] * 100, 0), ([1, 0] * 100, 1),
+                                          ([0] * 150 + [1], 0)])
+def test_one_callback_handles_at_most_drain_max_more_messages(rig_of, kinds, first):
+    """A backlog of fault messages, or of both kinds: DRAIN_MAX more per callback, in order.
+
+    What is left (in the queues, or taken before its place was settled) waits for the next
+    wake-up, which the node's guard condition brings with nothing else queued; timers and
+    parameter requests go between. Every message is handled once, in reception order. Fails if
+    only wrenches count against DRAIN_MAX (a fault backlog drained whole in one wake-up), or
+    if a message taken to settle another's place is handled at once (an interleaved backlog,
+    or a fault message behind 150 wrenches, drained whole).
+    """
+    rig = rig_of()
+    node = rig.node
+    queues = Queues(kinds)
+    order = []
+    stamp = {raw: info['received_timestamp'] for q in queues.queues for raw, info in q}
+    on_faults, on_wrench = node._on_faults, node._on_wrench_raw
+
+    def logged(handle):
+        def handled(raw):
+            order.append(stamp[raw])
+            return handle(raw)
+        return handled
+    saved, node._takers = node._takers, queues.takers
+    node._on_faults, node._on_wrench_raw = logged(on_faults), logged(on_wrench)
+    try:
+        raw, info = queues.queues[first].pop(0)
+        (node._on_faults_alone if first else node._on_wrench_queued)(raw, info)
+        assert len(order) == node_module.DRAIN_MAX + 1
+        assert queues.left() + len(node._left[0]) + len(node._left[1]) == len(kinds) - len(order)
+        # The next wake-ups take the rest, DRAIN_MAX + 1 at a time: the guard condition's,
+        # with nothing else queued, where a message was left taken; else the executor's take
+        # (a wrench first, as rclpy's wait set lists the subscriptions).
+        wakeups, resumed = 1, 0
+        deadline = time.monotonic() + 15.0
+        while len(order) < len(kinds) and time.monotonic() < deadline:
+            before = len(order)
+            if node._left[0] or node._left[1]:
+                rig.node_exec.spin_once(timeout_sec=0.5)
+                resumed += len(order) > before
+            else:
+                k = 0 if queues.queues[0] else 1
+                raw, info = queues.queues[k].pop(0)
+                (node._on_faults_alone if k else node._on_wrench_queued)(raw, info)
+            assert 0 < len(order) - before <= node_module.DRAIN_MAX + 1
+            wakeups += 1
+        assert order == sorted(stamp.values())
+        assert wakeups == -(-len(kinds) // (node_module.DRAIN_MAX + 1))
+        assert not (node._left[0] or node._left[1])
+        # Where both kinds are queued a stop leaves a message taken (its place unsettled):
+        # the guard condition's wake-ups; fault messages alone leave none.
+        assert (resumed > 0) == (len(set(kinds)) == 2)
+    finally:
+        node._takers = saved
+        node._on_faults, node._on_wrench_raw = on_faults, on_wrench
+
+
+def test_fault_messages_that_came_alone_are_counted_each(rig_of):
+    """Three fault messages queued, no wrench: one wake-up applies them, diagnostics count 3."""
+    node = rig_of().node
+    queues = Queues([1, 1, 1])
+    saved, node._takers = node._takers, queues.takers
+    try:
+        raw, info = queues.queues[1].pop(0)
+        node._on_faults_alone(raw, info)
+        assert queues.left() == 0
+        assert node._stats.fault_messages == 3
+        assert node._stats.fault_message_seconds_max <= node._stats.fault_message_seconds_total
+    finally:
+        node._takers = saved
+
+
+class ModelNode(node_module.HybridAllocatorNode):
+    """The node's drain with the middleware simulated (no rclpy): queues on a clock.
+
+    Every take and every message handled moves the clock on by a random step; the messages
+    scheduled up to the clock arrive then (reception time = scheduled time). Outputs are held
+    as with batch_outputs. Not initialised as a Node: only what _drain touches is set.
+    """
+
+    def __init__(self, schedule, rng):  # noqa: D107 - see the class
+        self.schedule, self.rng = list(schedule), rng
+        self.queues, self.clock = ([], []), 0
+        self.handled, self.events, self.per_callback = [], [], []
+        self.resume_pending = False
+        self._listener_cache = self._held_outputs = None
+        self._takers = (lambda: self._sim_take(0), lambda: self._sim_take(1))
+        self._allocator, self._batch_outputs = object(), True
+        self._left = ([], [])
+        self._resume = types.SimpleNamespace(
+            trigger=lambda: setattr(self, 'resume_pending', True))
+        self._stats = types.SimpleNamespace(record_fault_message=lambda seconds, count: None)
+
+    def tick(self, dt):
+        self.clock += dt
+        while self.schedule and self.schedule[0][0] <= self.clock:
+            t, kind = self.schedule.pop(0)
+            self.queues[kind].append(((kind, t), {'received_timestamp': t}))
+
+    def _sim_take(self, which):
+        self.tick(self.rng.choice([0, 1, 2]))
+        queue = self.queues[which]
+        return queue.pop(0) if queue else None
+
+    def _on_wrench_raw(self, raw):
+        self.handled.append(raw)
+        self._held_outputs.setdefault('setpoints', []).append(raw)
+        self.tick(self.rng.choice([0, 1, 3]))
+
+    def _on_faults(self, raw):
+        self.handled.append(raw)
+        self.events.append(raw)
+        self.tick(self.rng.choice([0, 1, 3]))
+
+    def _release_outputs(self):
+        for raw in self._held_outputs.pop('setpoints', []):
+            self.events.append(raw)
+
+    def _prepare_ahead(self):
+        pass
+
+    def run(self):
+        """Wake up as an executor would until everything is handled (see the test)."""
+        while self.schedule or self.queues[0] or self.queues[1] or self.resume_pending:
+            ready = [k for k in (0, 1) if self.queues[k]] + [2] * self.resume_pending
+            if not ready:
+                self.tick(1)
+                continue
+            k = self.rng.choice(ready)
+            before = len(self.handled)
+            if k == 2:
+                self.resume_pending = False
+                self._on_resume()
+            else:
+                raw, info = self.queues[k].pop(0)
+                (self._on_faults_alone if k else self._on_wrench_queued)(raw, info)
+            self.per_callback.append(len(self.handled) - before)
+
+
+def test_the_drain_handles_every_message_once_in_reception_order_whatever_the_timing():
+    """Random schedules of both kinds, arrivals between takes, the executor picking any ready.
+
+    Reference: the reception times. Every message handled once and in that order, each
+    wrench's setpoints out before the echo of any later fault message, no callback beyond
+    DRAIN_MAX + 1 messages, nothing left at the end. (The model is the review's of session 11.)
+    """
+    import random
+    worst = 0
+    for seed in range(300):
+        rng = random.Random(seed)
+        n = rng.randint(0, 300)
+        times = sorted(rng.sample(range(1, rng.choice([n + 2, 4 * n + 2, 4000])), n))
+        node = ModelNode([(t, rng.randint(0, 1)) for t in times], rng)
+        node.run()
+        assert [m[1] for m in node.handled] == times, seed
+        assert [m[1] for m in node.events] == times, seed
+        assert not (node._left[0] or node._left[1])
+        worst = max([worst] + node.per_callback)
+        assert worst <= node_module.DRAIN_MAX + 1, seed
+    # Some schedules queue more than one callback may take.
+    assert worst == node_module.DRAIN_MAX + 1
 
 
 def test_received_first_without_timestamps_applies_the_fault_at_once():

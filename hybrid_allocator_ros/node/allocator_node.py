@@ -41,8 +41,9 @@ NODE_NAME = 'hybrid_allocator'
 #: Seconds between repeats of the same warning about bad input.
 WARN_THROTTLE = 1.0
 
-#: Queued wrenches one executor wake-up allocates at most (beyond the one it was woken for):
-#: a parameter request or a timer waits behind no more than this many allocations.
+#: Queued messages (wrenches and fault messages) one callback handles at most beyond the one
+#: it was given: a parameter request or a timer waits behind no more than about this many
+#: (twice, when both subscriptions were ready at one wait; see _drain).
 DRAIN_MAX = 64
 
 
@@ -137,6 +138,11 @@ class HybridAllocatorNode(Node):
             Float64MultiArray, ros_messages.FAULTS_TOPIC, self._on_faults_alone,
             ros_messages.FAULTS_SUB_QOS, raw=True)
         self._takers = _takers(wrench_sub, faults_sub)
+        # Messages a drain took but left for the next wake-up (DRAIN_MAX reached before their
+        # place was settled), per kind in reception order, and the guard condition that
+        # brings that wake-up (_drain).
+        self._left = ([], [])
+        self._resume = self.create_guard_condition(self._on_resume)
         if self._awaiting:
             self._description_sub = self.create_subscription(
                 String, ros_messages.DESCRIPTION_TOPIC, self._on_description,
@@ -322,7 +328,7 @@ class HybridAllocatorNode(Node):
         self._drain((msg, info), None)
 
     def _drain(self, wrench, faults):
-        """Take everything queued, in reception order, in this executor wake-up; return wrenches.
+        """Take what is queued, in reception order, in this wake-up; return (wrenches, faults).
 
         ``wrench`` or ``faults`` is the message the executor delivered, (CDR bytes, info), the
         other None. One executor wake-up costs several times the allocation itself (rclpy
@@ -331,56 +337,84 @@ class HybridAllocatorNode(Node):
         controller's cycle) are taken here directly from the subscriptions: one setpoints
         message per wrench, as before, and each fault message in force exactly where it was
         received among them (the subscriptions' reception times, ``_received_first``): a
-        message is handled once the other queue was looked at after it was taken, so whatever
-        that queue still holds came later. Parameter requests and timers wait for the end,
-        as they wait for a callback (a parameter change still falls between two wrenches):
-        no more wrenches are taken than DRAIN_MAX, beyond those that settle the place of a
-        fault message taken already. Then the idle work (``_prepare_ahead``).
+        message is handled when the other kind's message taken is later, or the other queue,
+        looked at after it was taken, was empty; each queue is in reception order, so what a
+        queue still holds came later. Parameter requests and timers wait for the end, as they
+        wait for a callback (a parameter change still falls between two wrenches): once
+        DRAIN_MAX messages are handled, a message taken whose place is not settled yet is
+        left, first of its kind (``_left``), for the next wake-up, which a guard condition
+        brings (``_on_resume``) and which takes what was left before the subscriptions'
+        queues. Then the idle work (``_prepare_ahead``).
         """
         # A new wake-up: the subscriber counts are asked again (see _listeners).
         self._listener_cache = None
-        if self._takers is None or self._allocator is None:
+        if self._allocator is None:
+            # Before the URDF: nothing is taken, one message per wake-up.
             if wrench is not None:
                 self._on_wrench_raw(wrench[0])
-            else:
+            elif faults is not None:
                 self._on_faults(faults[0])
             self._prepare_ahead()
-            return int(wrench is not None)
+            return int(wrench is not None), int(faults is not None)
+        left = self._left
+        # Taken by the executor just now: after anything of its kind left from before.
+        if wrench is not None:
+            left[0].append(wrench)
+        if faults is not None:
+            left[1].append(faults)
+        wrench = faults = None
         if self._batch_outputs:
             self._held_outputs = {}
-        allocated = 0
+        allocated = applied = 0
         try:
             while True:
                 if wrench is not None and faults is not None:
                     if _received_first(faults[1], wrench[1]):
                         self._apply_taken(faults[0])
-                        faults = None
+                        faults, applied = None, applied + 1
                     else:
                         self._on_wrench_raw(wrench[0])
                         wrench, allocated = None, allocated + 1
+                elif allocated + applied > DRAIN_MAX:
+                    # Its place would need the other queue looked at once more.
+                    if wrench is not None:
+                        left[0].insert(0, wrench)
+                    elif faults is not None:
+                        left[1].insert(0, faults)
+                    break
                 elif wrench is not None:
-                    faults = self._take(1)
+                    faults = self._next(1)
                     if faults is None:
                         self._on_wrench_raw(wrench[0])
                         wrench, allocated = None, allocated + 1
                 elif faults is not None:
-                    wrench = self._take(0)
+                    wrench = self._next(0)
                     if wrench is None:
                         self._apply_taken(faults[0])
-                        faults = None
-                elif allocated > DRAIN_MAX:
-                    break
+                        faults, applied = None, applied + 1
                 else:
-                    wrench = self._take(0)
+                    wrench = self._next(0)
                     if wrench is None:
-                        faults = self._take(1)
+                        faults = self._next(1)
                         if faults is None:
                             break
         finally:
             self._release_outputs()
             self._held_outputs = None
+            if left[0] or left[1]:
+                self._resume.trigger()
         self._prepare_ahead()
-        return allocated
+        return allocated, applied
+
+    def _next(self, which):
+        """Return the next wrench (0) or fault message (1): one left from before, else a take."""
+        left = self._left[which]
+        return left.pop(0) if left else self._take(which)
+
+    def _on_resume(self):
+        """Go on with what the last drain left (DRAIN_MAX reached; its guard condition)."""
+        if self._left[0] or self._left[1]:
+            self._drain(None, None)
 
     def _apply_taken(self, raw):
         """Put a fault message of ``_drain`` in force, the outputs held before it released."""
@@ -539,12 +573,13 @@ class HybridAllocatorNode(Node):
     def _on_faults_alone(self, msg, info):
         """Take a fault message the executor delivered, and what is queued behind it (_drain).
 
-        Timed when it came alone (nothing else queued): all the node's time on it, the idle
-        work after it included (``record_fault_message``).
+        Timed when no wrench came with it: all the node's time on the fault messages of the
+        wake-up, the idle work after them included (``record_fault_message``).
         """
         start = time.perf_counter()
-        if self._drain(None, (msg, info)) == 0:
-            self._stats.record_fault_message(time.perf_counter() - start)
+        wrenches, faults = self._drain(None, (msg, info))
+        if not wrenches:
+            self._stats.record_fault_message(time.perf_counter() - start, faults)
 
     def _on_faults(self, raw):
         """Put a thruster_faults message (CDR bytes) in force, or reject it; echo the state."""

@@ -54,16 +54,19 @@ class AllocationStats:
         if seconds > self.fault_state_seconds_max:
             self.fault_state_seconds_max = seconds
 
-    def record_fault_message(self, seconds):
-        """Count one fault message taken in a wake-up of its own and the node's time on it.
+    def record_fault_message(self, seconds, count=1):
+        """Count ``count`` fault messages of a wake-up with no wrench, and the node's time on them.
 
         All of it: parsing, the state (``record_fault_state``), the log, the echo and the idle
-        work after it (the executor's own wake-up is not the node's to time).
+        work after them (the executor's own wake-up is not the node's to time); the maximum
+        is the largest per-message mean of one wake-up (``seconds / count``).
         """
-        self.fault_messages += 1
+        if count < 1:
+            return
+        self.fault_messages += count
         self.fault_message_seconds_total += seconds
-        if seconds > self.fault_message_seconds_max:
-            self.fault_message_seconds_max = seconds
+        if seconds / count > self.fault_message_seconds_max:
+            self.fault_message_seconds_max = seconds / count
 
     def record_build(self, seconds):
         """Count one allocator built from scratch (start-up, epsilon, W_v, geometry)."""
