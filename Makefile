@@ -38,7 +38,7 @@ test-kernels:
 	done
 
 # The core against the independent reference at dPhi (test/fuzz_exactness.py: what it draws,
-# its exit codes). SEEDS="FIRST LAST"; 20,000 seeds take about 16 minutes.
+# its exit codes). SEEDS="FIRST LAST"; 20,000 seeds take about 22 minutes.
 SEEDS ?= 0 5000
 fuzz: setup
 	$(BIN)/python test/fuzz_exactness.py --seeds $(SEEDS)

@@ -17,7 +17,7 @@ cost no worse than the reference's beyond round-off; its setpoints are compared 
 reference's (``setpoints_off``; a u at a rounding boundary can differ by round-off).
 
 Usage: ``python test/fuzz_exactness.py [--seeds FIRST LAST]`` (``make fuzz``; seeds 0..5000
-by default, 45,000 calls in about 4 minutes). A call off by more than ``OFF`` is counted
+by default, 60,000 calls in about 5 minutes). A call off by more than ``OFF`` is counted
 ``reference_worse`` when its residual is smaller than the reference's beyond round-off (BVLS
 can stop short), ``tied`` when the two residuals are within round-off and u is no worse in
 one of the two stages (which pattern is the optimum is then beyond double precision), else
