@@ -23,7 +23,13 @@ halfway between two wrenches, in an executor wake-up of its own, as from a detec
 clock of its own. ``--fault-same`` sends the first state drawn in every message: the node
 changes no state, so node − node0 is what the messages alone cost it (wake-ups, the take,
 the parse, the echo; "faults behind" then means nothing: any message's state reproduces an
-answer). The relay has no fault input and
+answer). ``--fault-drift D`` makes the stream an efficiency estimate: each message moves every
+s_i of the one before by a normal step of deviation D (kept in [0.3, 1]), where fresh s_i
+every message are the worst case. ``--smooth`` sends the commands in order along a closed
+curve through all three regions, as a controller's wrench moves, where the drawn ones jump
+(the allocator's saturation pattern then mostly stays from one wrench to the next; with a
+drifting estimate that is what a fault estimate costs on a vehicle). The relay has no fault
+input and
 ignores them; a third row, node0, is the same node process in slices of their own with the
 stream paused (the last state stays in force), the baseline of what the stream costs it,
 printed in % of a core (issue 9's target: < 5 % at 100 Hz) and as a share of the relay's
@@ -48,6 +54,7 @@ latency, from the earliest send, is an upper bound).
     python bench/bench_node_latency.py --rates 500 --fault-rate 1000   # issue 9's scenario
     python bench/bench_node_latency.py --rates 100 --fault-rate 100
     python bench/bench_node_latency.py --rates 100 --fault-rate 100 --fault-offset 0.5
+    python bench/bench_node_latency.py --rates 100 --fault-rate 100 --fault-drift 0.01 --smooth
 """
 
 import argparse
@@ -130,17 +137,27 @@ def run_relay():
     return 0
 
 
-def command_table(k, seed=7):
+def command_table(k, seed=7, smooth=False):
     """Return k commands whose setpoints are distinct for relay and allocator alike.
 
     Drawn from the unit cube, so that the allocator meets all three regions (pseudoinverse,
-    fixed point, outside) roughly as often as an aggressive controller makes it.
+    fixed point, outside) roughly as often as an aggressive controller makes it. ``smooth``
+    (``--smooth``): k points in order along a closed curve (``smooth_curve``: one period, so
+    cycling them is a periodic manoeuvre), less those whose setpoints repeat a point's before
+    (so perhaps fewer than k); a wrench then keeps its saturation pattern from one command to
+    the next most of the time, as a controller's does.
     """
     rng = np.random.default_rng(seed)
     alloc = HybridAllocator()
     taus, seen_node, seen_relay, regions = [], set(), set(), {}
+    curve = smooth_curve(k) if smooth else None
     while len(taus) < k:
-        tau = rng.uniform(-1.0, 1.0, 3)
+        if curve is None:
+            tau = rng.uniform(-1.0, 1.0, 3)
+        elif curve:
+            tau = curve.pop(0)
+        else:
+            break
         r = alloc.allocate(tau)
         a = tuple(r.setpoints.tolist())
         b = tuple(relay_setpoints(tau).tolist())
@@ -151,6 +168,18 @@ def command_table(k, seed=7):
         taus.append(tau)
         regions[r.region] = regions.get(r.region, 0) + 1
     return np.array(taus), regions
+
+
+def smooth_curve(m):
+    """Return m points, in order, of a closed curve through the unit cube (``command_table``).
+
+    Surge, sway and yaw at 1, 2 and 3 cycles a period (a Lissajous curve), amplitude 0.6:
+    on the paper's X about 40 % of it inside Phi_p, 25 % in the fixed-point region, 35 %
+    outside Phi.
+    """
+    t = np.arange(m) * (2.0 * math.pi / m)
+    return list(0.6 * np.stack([np.sin(t), np.sin(2.0 * t + 0.7), np.sin(3.0 * t + 1.9)],
+                               axis=1))
 
 
 class NodeModel:
@@ -295,23 +324,32 @@ class FaultStream:
     ``states[k]`` and ``sent[k]`` (perf_counter) of message k, over all slices of one target:
     the node keeps the last state in force from one slice to the next. ``offset``: where in
     the wrenches' cycle the messages go out, in periods of the stream (``--fault-offset``);
-    ``same``: every message carries the first state drawn (``--fault-same``).
+    ``same``: every message carries the first state drawn (``--fault-same``); ``drift``: each
+    message moves every s_i of the one before by a normal step of that deviation, kept in
+    [low, 1] (``--fault-drift``: an efficiency estimate), the first drawn as without it.
     """
 
-    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW, offset=0.0, same=False):
+    def __init__(self, n=N_THRUSTERS, seed=FAULT_SEED, low=FAULT_LOW, offset=0.0, same=False,
+                 drift=0.0):
         """Seed the RNG; nothing is drawn yet."""
         self.n = n
         self.low = low
         self.offset = offset
         self.same = same
+        self.drift = drift
         self.rng = np.random.default_rng(seed)
         self.states = []
         self.sent = []
 
     def next_payload(self):
         """Draw the next state and return its message as CDR bytes (recorded when sent)."""
-        s = self.states[0] if self.same and self.states else \
-            self.rng.uniform(self.low, 1.0, self.n)
+        if self.same and self.states:
+            s = self.states[0]
+        elif self.drift and self.states:
+            s = np.clip(self.states[-1] + self.rng.normal(0.0, self.drift, self.n),
+                        self.low, 1.0)
+        else:
+            s = self.rng.uniform(self.low, 1.0, self.n)
         self.states.append(s)
         return ros_messages.thruster_array_cdr(s.tolist())
 
@@ -629,8 +667,15 @@ def main(argv=None):
     parser.add_argument('--fault-same', action='store_true',
                         help='every fault message the same s_i: the node changes no state, '
                         'so node - node0 is what the messages alone cost it')
+    parser.add_argument('--fault-drift', type=float, default=0.0, metavar='D',
+                        help='each fault message moves every s_i of the one before by a normal '
+                        'step of deviation D, kept in [0.3, 1] (an efficiency estimate; '
+                        'default 0: fresh s_i every message)')
     parser.add_argument('--commands', type=int, default=64,
                         help='distinct commands cycled through (default 64)')
+    parser.add_argument('--smooth', action='store_true',
+                        help='the commands in order along a closed curve through all three '
+                        "regions, as a controller's (default: drawn from the cube)")
     parser.add_argument('--json', help='also write the figures to this file')
     parser.add_argument('--log-dir', default=os.path.join(ROOT, 'out', 'bench_node_latency'))
     parser.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
@@ -641,6 +686,10 @@ def main(argv=None):
         parser.error('--fault-rate must be >= 0')
     if not 0.0 <= args.fault_offset < 1.0:
         parser.error('--fault-offset must be in [0, 1)')
+    if not 0.0 <= args.fault_drift <= 1.0:
+        parser.error('--fault-drift must be in [0, 1]')
+    if args.fault_drift and args.fault_same:
+        parser.error('--fault-drift and --fault-same exclude each other')
     os.makedirs(args.log_dir, exist_ok=True)
     # The relay in the caller's domain (else a private one), the node in a private domain of its
     # own, held until this process exits (domain + 100 could exceed the 0..101 Fast DDS allows).
@@ -649,15 +698,20 @@ def main(argv=None):
     else:
         domain_id = PrivateDomain().acquire().domain_id
     node_domain = PrivateDomain(avoid=str(domain_id)).acquire().domain_id
-    taus, regions = command_table(args.commands)
+    try:
+        taus, regions = command_table(args.commands, smooth=args.smooth)
+    except ValueError as exc:
+        parser.error(str(exc))
     relay_answers = [tuple(relay_setpoints(t).tolist()) for t in taus]
     fr = args.fault_rate
-    print(f'{len(taus)} commands, allocator regions {regions}; domains {domain_id} (relay), '
+    print(f'{len(taus)} commands{" along a curve" if args.smooth else ""}, allocator regions '
+          f'{regions}; domains {domain_id} (relay), '
           f'{node_domain} (node); {args.duration:g} s per rate and target in '
           f'{args.segments} alternating slices'
           + (f'; thruster_faults at {fr:g} Hz, s_i in [{FAULT_LOW:g}, 1] (seed {FAULT_SEED}), '
              f'{args.fault_offset:g} of a period after the wrenches'
              + (', all the same state' if args.fault_same else '')
+             + (f', drifting by {args.fault_drift:g} a message' if args.fault_drift else '')
              + ', node0 = the node with them paused' if fr else ''), flush=True)
     header = (f'{"target":<6} {"rate":>6} {"sent":>6} {"drops":>5} {"p50 ms":>7} '
               f'{"p99 ms":>7} {"max ms":>7} {"CPU %":>6} {"RSS MiB":>8} {"dRSS KiB":>8}')
@@ -668,9 +722,11 @@ def main(argv=None):
     try:
         # Both drivers publish the same stream (the relay's to nobody): the same harness load.
         relay = Target('relay', domain_id, args.log_dir, lambda key, k: relay_answers[key],
-                       FaultStream(offset=args.fault_offset, same=args.fault_same) if fr else None)
+                       FaultStream(offset=args.fault_offset, same=args.fault_same,
+                                   drift=args.fault_drift) if fr else None)
         targets.append(relay)
-        stream = FaultStream(offset=args.fault_offset, same=args.fault_same) if fr else None
+        stream = FaultStream(offset=args.fault_offset, same=args.fault_same,
+                             drift=args.fault_drift) if fr else None
         node = Target('node', node_domain, args.log_dir,
                       NodeModel(taus, stream.states if fr else []), stream)
         targets.append(node)

@@ -160,13 +160,50 @@ def test_node_model_keeps_the_state_before_a_refused_one():
 
 
 @pytest.mark.parametrize('argv', [['--fault-offset', '1.0'], ['--fault-offset', '-0.1'],
-                                  ['--fault-rate', '-1']])
-def test_an_offset_or_rate_out_of_range_is_a_usage_error(argv, capsys):
-    """--fault-offset outside [0, 1) or a negative --fault-rate: exit 2 before any DDS."""
+                                  ['--fault-rate', '-1'], ['--fault-drift', '-0.01'],
+                                  ['--fault-drift', '0.01', '--fault-same']])
+def test_an_offset_rate_or_drift_out_of_range_is_a_usage_error(argv, capsys):
+    """--fault-offset outside [0, 1), a negative rate or drift, or drift with same: exit 2."""
     with pytest.raises(SystemExit) as exc:
         bench.main(argv)
     assert exc.value.code == 2
     assert '--fault-' in capsys.readouterr().err
+
+
+def test_a_drifting_stream_moves_each_s_i_by_about_the_deviation_and_stays_in_range():
+    """--fault-drift: a random walk of s_i in [0.3, 1]; fresh draws jump by ~0.2 on average."""
+    def steps(stream, m=400):
+        for _ in range(m):
+            stream.next_payload()
+        states = np.array(stream.states)
+        assert states.min() >= bench.FAULT_LOW and states.max() <= 1.0
+        return np.abs(np.diff(states, axis=0))
+    drift = steps(bench.FaultStream(drift=0.01))
+    # |N(0, 0.01)| has mean 0.008; the clip to the range only shortens a step.
+    assert 0.005 < drift.mean() < 0.009 and drift.max() < 0.06
+    assert steps(bench.FaultStream()).mean() > 0.15
+    # The first state is drawn as without drift: the same seed, the same first message.
+    a, b = bench.FaultStream(drift=0.01), bench.FaultStream()
+    assert a.next_payload() == b.next_payload()
+
+
+def test_smooth_commands_follow_the_curve_in_order_through_every_region():
+    """--smooth: the curve's points in order, none skipped but repeats; all three regions."""
+    taus, regions = bench.command_table(256, smooth=True)
+    curve = np.array(bench.smooth_curve(256))
+    # Each command is a point of the curve, later than the one before.
+    where = [int(np.flatnonzero((curve == t).all(axis=1))[0]) for t in taus]
+    assert where == sorted(where) and len(set(where)) == len(where)
+    assert len(taus) > 0.85 * 256
+    assert set(regions) == {'pseudoinverse', 'fixed_point', 'outside'}
+    # Consecutive commands close (the largest step of the curve), the cube's far apart.
+    step = np.abs(np.diff(np.vstack([taus, taus[:1]]), axis=0)).max(axis=1)
+    assert step.max() < 0.1
+    drawn, _ = bench.command_table(64)
+    assert np.abs(np.diff(drawn, axis=0)).max(axis=1).mean() > 0.5
+    # Setpoints pairwise distinct, as the matching needs.
+    answers = [tuple(bench.HybridAllocator().allocate(t).setpoints.tolist()) for t in taus]
+    assert len(set(answers)) == len(answers)
 
 
 def _rows(cost, node_drops=0):
