@@ -4,7 +4,9 @@ Every expected value comes from allocation_reference (scipy's BVLS for stage 1, 
 stage 2, scipy's LP for Phi and the scaling), never from the package's solver.
 """
 
+import gc
 import itertools
+import weakref
 import zlib
 
 import pytest
@@ -490,6 +492,65 @@ def test_fault_state_cost_is_exposed():
     assert alloc.fault_state_builds == builds + 1 and alloc.last_build_seconds > 0.0
     alloc.set_fault_bounds([1.0, 1.0, 1.0, 1.0])    # cached: no build
     assert alloc.fault_state_builds == builds + 1
+
+
+@pytest.mark.parametrize('compiled', [True, False])
+def test_a_state_builds_its_pseudoinverse_when_a_call_first_needs_it(compiled):
+    """A fault estimate's state: the eq. 13 rows wait for a call, then are the reference's.
+
+    Only what is read is built (``FaultState.__getattr__``), and it is built before any call
+    where a refusal may come of it (the conditioning bound fails: the SVD check), so that
+    set_fault_bounds still refuses at once (the test above).
+    """
+    rng = np.random.default_rng(4860)
+    B, u_min = layout(5, rng)
+    s = [1.0, 0.6, 0.9, 0.4, 0.75]
+    alloc = HybridAllocator(B=B, u_min=u_min, fault_bounds=s, compiled=compiled)
+    alloc.prepare()
+    alloc.set_fault_bounds([0.9, 0.6, 0.9, 0.4, 0.75])
+    st = alloc._state
+    assert '_pinv_c' not in st.__dict__ and (0,) * 5 not in st._patterns_in
+    # Inside Phi_p: the weighted pseudoinverse's u (eq. 13-14), in the allocator's units.
+    tau = 0.02 * np.abs(B).sum(axis=1)
+    r = alloc.allocate(tau)
+    assert r.region == 'pseudoinverse' and '_pinv_c' in st.__dict__
+    np.testing.assert_allclose(r.u, pinv_w(B, st._s_all) @ tau, atol=1e-12)
+    # P reads it (and builds it on a state no call has used yet).
+    fresh = HybridAllocator(B=B, u_min=u_min, fault_bounds=[0.5, 0.6, 0.9, 0.4, 0.75])
+    np.testing.assert_allclose(fresh.pseudoinverse_matrix, pinv_w(B, fresh.fault_bounds),
+                               atol=1e-12)
+    np.testing.assert_allclose(alloc.pseudoinverse_matrix, pinv_w(B, st._s_all), atol=1e-12)
+    # Where the conditioning bound fails (HT3 and HT4 nearly parallel, one weak), at once.
+    B2 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 2e-4], [0.0, 0.0, 1.0, 1.0]])
+    weak = HybridAllocator(B=B2, fault_bounds=[1.0, 1.0, 0.01, 1.0], compiled=compiled)
+    assert weak._state.layout.max_cond * weak._state._w_ratio > solver.COND_MAX
+    assert '_pinv_c' in weak._state.__dict__
+
+
+def test_a_replaced_fault_state_is_freed_at_once():
+    """A fault estimate's states go when the cache drops them, with no cyclic collection.
+
+    A state kept alive by a reference cycle would wait for the collector: at 100 states a
+    second, its full passes, which the node's frozen start-up objects keep short, would grow.
+    """
+    rng = np.random.default_rng(4861)
+    alloc = HybridAllocator()
+    refs = []
+    gc.disable()
+    try:
+        for j in range(40):
+            alloc.set_fault_bounds(rng.uniform(0.3, 1.0, 4).tolist())
+            alloc.prepare()
+            # Every other state replaced before any call (what a call builds lazily, unbuilt).
+            for tau in (rng.uniform(-1.0, 1.0, 3), rng.uniform(-0.2, 0.2, 3))[:2 * (j % 2)]:
+                alloc.allocate(tau)
+                alloc.prepare()
+            refs.append(weakref.ref(alloc._state))
+        kept = {id(st) for st in alloc._states.values()}
+        assert len(kept) == 16
+        assert [r() is not None for r in refs] == [id(r()) in kept for r in refs]
+    finally:
+        gc.enable()
 
 
 def test_each_side_of_the_batch_is_built_alone_and_alike():
@@ -1657,6 +1718,61 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
             assert np.array_equal(_bits(st._gauge_c[:len(want)]), _bits(want))
             # Asymmetric bounds: Phi's centre is off the origin, the offsets differ.
             assert (box is None) == all(a == b for a, b in zip(want[3::5], want[4::5]))
+            # warm_step's facet rows, the same offsets, each facet +f and -f.
+            fr = st._facet_rows
+            for f in range(1, len(want) // 5 + 1):
+                row = want[5 * f - 5:5 * f]
+                assert np.array_equal(_bits(fr[f]), _bits(row[:4]))
+                assert np.array_equal(_bits(fr[-f]), _bits(row[:3] + [-row[4]]))
+            # Asked for one at a time before the gauge (a warm call outside Phi tests its
+            # own facet): the same bits, and the gauge built after them too.
+            again = solver.FaultState(st._B, st._s_all, alloc.u_min, alloc.u_max,
+                                      alloc._weighting, alloc.epsilon, layout=alloc._layout)
+            m = len(want) // 5
+            for f in (-m, 1):
+                assert np.array_equal(_bits(again._facet_rows[f]), _bits(fr[f]))
+            assert len(again._facet_rows) == 4 and '_gauge_c' not in again.__dict__
+            assert np.array_equal(_bits(again._gauge_c), _bits(st._gauge_c))
+            with pytest.raises(KeyError):
+                again._facet_rows[m + 1]
+
+
+def test_a_state_replaced_before_a_call_builds_no_pseudoinverse_and_no_gauge():
+    """A fault estimate: each state certifies the warm pattern, and is gone before more.
+
+    Only what a call reads is built (``FaultState.__getattr__``): a warm call outside Phi its
+    own facet's rows. A state of rank < 3 has no gauge at all (None, never built).
+    """
+    rng = np.random.default_rng(4862)
+    B, u_min = layout(6, rng)
+    alloc = HybridAllocator(B=B, u_min=u_min)
+    alloc.prepare()
+    tau = 1.3 * np.abs(B).sum(axis=1) * np.array([0.6, -0.3, 0.4])
+    first = alloc.allocate(tau)
+    assert first.region == 'outside'
+    alloc.prepare()
+    s = np.ones(6)
+    for _ in range(5):
+        s = np.clip(s - rng.uniform(0.0, 0.01, 6), 0.3, 1.0)
+        alloc.set_fault_bounds(s)
+        alloc.prepare()
+        r = alloc.allocate(tau)
+        alloc.prepare()
+        st = alloc._state
+        built = st.__dict__
+        assert '_pinv_c' not in built and '_gauge_c' not in built
+        assert len(st._facet_rows) == 2
+        # The exact optimum all the same (the independent reference, the mode's).
+        ref = exact_box(tau, B, s * u_min, s, s)
+        np.testing.assert_allclose(r.u, ref, atol=1e-7)
+    # Two thrusters out of three lateral ones: rank 2, no gauge to build.
+    B2 = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0], [0.3, -0.3, 0.2, -0.2]])
+    alloc2 = HybridAllocator(B=B2, fault_bounds=[1.0, 1.0, 0.0, 0.0])
+    st2 = alloc2._state
+    assert st2.rank == 2 and not st2.has_gauge and st2.gauge is None and st2._gauge_fn is None
+    with pytest.raises(AttributeError):
+        st2._facet_rows
+    alloc2.allocate([0.5, 0.0, 0.1])
 
 
 def _distance(a, b):
@@ -1893,6 +2009,9 @@ def test_search_steps_a_built_candidate_before_one_whose_rows_it_would_build():
     st = alloc._state
     t0, t1, t2 = (0.05 * np.abs(B).sum(axis=1) * np.array(alloc._row_scale)).tolist()
     tn = max(abs(t0), abs(t1), abs(t2))
+    # The all-free pattern's rows come with the pseudoinverse's, built when first needed.
+    assert (0, 0, 0, 0) not in st._patterns_in
+    st.pseudoinverse(t0, t1, t2, tn)
     st.coefficients((1, 0, 0, 0), True)
     assert (0, 1, 0, 0) not in st._patterns_in and (0, 0, 0, 0) in st._patterns_in
     stepped = []

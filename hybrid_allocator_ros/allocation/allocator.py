@@ -430,7 +430,7 @@ class HybridAllocator:
         # Only where allocate() takes the warm step (least squares, a state of rank 3, which
         # has the gauge): elsewhere no call would try a hint.
         st = self._state
-        if max_patterns and not self._approximate and st.gauge and \
+        if max_patterns and not self._approximate and st.has_gauge and \
                 (self._hint is None or self._hint[0] is not warm):
             hint = st.speculate(warm, last)
             self._hint = None if hint is None else (warm, hint)
@@ -477,7 +477,7 @@ class HybridAllocator:
         st = self._state
         warm = self._warm
         tried = None
-        if warm is not None and not self._approximate and st.gauge:
+        if warm is not None and not self._approximate and st.has_gauge:
             ua, key, inside, c, f = st.warm_step(t0, t1, t2, tn, warm, self._hint)
             if ua is not None:
                 # c: key's rows on the side certified (which may not be the warm pattern's);
@@ -498,7 +498,7 @@ class HybridAllocator:
         iterations = 0
         key = None
         inner, f = True, None
-        g = st.gauge(t0, t1, t2)[0] if self._approximate and st.gauge else 0.0
+        g = st.gauge(t0, t1, t2)[0] if self._approximate and st.has_gauge else 0.0
         if g > 1.0 + TOL_GAUGE:
             if self.mode == 'truncation':
                 ua = st.pseudoinverse(t0, t1, t2, tn)[0]

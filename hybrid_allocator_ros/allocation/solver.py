@@ -211,6 +211,46 @@ def _facets(layout, alive):
     return out
 
 
+class _FacetRows(dict):
+    """Facet +-f's value n . tau / offset as (n, signed 1 / offset): warm_step's, per state.
+
+    A row is computed when first asked for (``__missing__``), or all with the gauge
+    (``FaultState._build_gauge``): outside Phi a warm call tests one facet, its own, and a
+    fault estimate's state is mostly replaced before any call needs the gauge.
+    """
+
+    __slots__ = ('facets', 'mid', 'half')
+
+    def __init__(self, facets, lo, hi):
+        """Keep the alive set's facets (``_facets``) and the state's bounds about their middle."""
+        super().__init__()
+        self.facets = facets
+        self.mid = [(a + b) * 0.5 for a, b in zip(lo, hi)]
+        self.half = [(b - a) * 0.5 for a, b in zip(lo, hi)]
+
+    def fill(self, which):
+        """Compute the rows of facets ``which`` (indices f >= 1)."""
+        facets, half, mid = self.facets, self.half, self.mid
+        # Symmetric bounds (mid all 0.0): every shift is a sum of +-0.0 from 0.0, so +0.0.
+        centred = not any(mid)
+        for f in which:
+            (n0, n1, n2), pa, apa, _ = facets[f - 1]
+            h = shift = 0.0
+            for a, r in zip(apa, half):
+                h += a * r
+            if not centred:
+                for p, m in zip(pa, mid):
+                    shift += p * m
+            self[f] = (n0, n1, n2, 1.0 / (h + shift))
+            self[-f] = (n0, n1, n2, -(1.0 / (h - shift)))
+
+    def __missing__(self, f):
+        if f == 0 or abs(f) > len(self.facets):
+            raise KeyError(f)
+        self.fill((abs(f),))
+        return self[f]
+
+
 def _pinv(U, sv, Vt, rank):
     """Batched pseudoinverse from an SVD, singular values past ``rank`` treated as zero."""
     k = sv.shape[1]
@@ -261,7 +301,8 @@ class FaultState:
         self.epsilon = float(epsilon)
         self.dead = na < self.n
         self.B_rows = aset.B_rows
-        self.gauge = self._gauge_fn = None
+        # Rank 3 (below): the gauge of Phi, built when first read (__getattr__).
+        self.has_gauge = False
         self.free_key = (0,) * na
         self.compiled = bool(compiled)
         self._patterns_in = {}
@@ -283,6 +324,7 @@ class FaultState:
         # Ascending: inserting each dead thruster's 0 at its index leaves the others in place.
         self._dead_idx = tuple(i for i in range(self.n) if i not in al)
         if na == 0:
+            self.gauge = self._gauge_fn = None
             self.rank = 0
             self.extent = 0.0
             self.off_rows = tuple(tuple(r) for r in np.eye(3).tolist())
@@ -317,7 +359,45 @@ class FaultState:
             rows += (w, lo, hi)
         self._state_rows = tuple(rows)
         self._rows_fn = codegen.compiled('rows', na) if compiled else _rows_plain
-        # Steps 1-2 (eq. 13): the all-free pattern's closed form is the weighted pseudoinverse.
+        # Steps 1-2 (eq. 13), the pseudoinverse, and the gauge: built when first read
+        # (__getattr__) where no refusal can come of it (rank 3, the conditioning bound above
+        # passed: the scalar closed form), else now.
+        if not (self.rank == 3 and layout.max_cond * self._w_ratio <= COND_MAX):
+            self._build_pinv()
+        self._step_fn = codegen.compiled('step', na) if compiled else codegen.step_plain
+        self._step_in_fn = codegen.compiled('step_in', na) if compiled else codegen.step_in_plain
+        # Outside Phi (the W_v rows): a sign left unresolved by the rows is settled (_settle).
+        self._step_out_fn = codegen.compiled('step_out', na) if compiled else \
+            codegen.step_out_plain
+        self._W_rows = w_shared.W_rows
+        # Outside range(B) means outside Phi: orthonormal normals of range(B) when B lost rank.
+        if self.rank < 3:
+            self.gauge = self._gauge_fn = None
+            U_svd = np.linalg.svd(np.array(self.B_rows))[0]
+            self.off_rows = tuple(tuple(U_svd[:, k].tolist()) for k in range(self.rank, 3))
+        else:
+            self.off_rows = ()
+            self.has_gauge = True
+
+    #: What a state builds when it is first read (``__getattr__``), and the method that builds
+    #: it: a fault estimate's state is mostly replaced before any call needs either (a warm
+    #: pattern certified, ``warm_step``, needs neither the pseudoinverse nor the gauge).
+    _LAZY = {'_pinv_fn': '_build_pinv', '_pinv_c': '_build_pinv', '_P': '_build_pinv',
+             'gauge': '_build_gauge', '_gauge_fn': '_build_gauge', '_gauge_c': '_build_gauge',
+             '_facet_rows': '_build_facet_rows', 'facet_keys': '_build_gauge'}
+
+    def __getattr__(self, name):
+        """Build a ``_LAZY`` attribute when it is first read (only then is this called)."""
+        build = self._LAZY.get(name)
+        # A state of rank < 3 has no gauge: gauge and _gauge_fn are None, the rest absent.
+        if build is None or (build != '_build_pinv' and self.__dict__.get('rank') != 3):
+            raise AttributeError(f'{type(self).__name__!r} object has no attribute {name!r}')
+        getattr(self, build)()
+        return self.__dict__[name]
+
+    def _build_pinv(self):
+        """Compute the pseudoinverse step's rows (eq. 13): the all-free pattern's closed form."""
+        na = len(self.alive)
         entry = self._maps_of(True, (1 << na) - 1) if self.rank == 3 else None
         if entry is not None:
             c = self.coefficients(self.free_key, True)
@@ -339,21 +419,8 @@ class FaultState:
             pc += [row[0], row[1], row[2], rel * (abs(row[0]) + abs(row[1]) + abs(row[2])),
                    self.lo[j], self.hi[j]]
         self._pinv_c = tuple(pc)
-        self._pinv_fn = codegen.compiled('pseudoinverse', na) if compiled else \
+        self._pinv_fn = codegen.compiled('pseudoinverse', na) if self.compiled else \
             codegen.pseudoinverse_plain
-        self._step_fn = codegen.compiled('step', na) if compiled else codegen.step_plain
-        self._step_in_fn = codegen.compiled('step_in', na) if compiled else codegen.step_in_plain
-        # Outside Phi (the W_v rows): a sign left unresolved by the rows is settled (_settle).
-        self._step_out_fn = codegen.compiled('step_out', na) if compiled else \
-            codegen.step_out_plain
-        self._W_rows = w_shared.W_rows
-        # Outside range(B) means outside Phi: orthonormal normals of range(B) when B lost rank.
-        if self.rank < 3:
-            U_svd = np.linalg.svd(np.array(self.B_rows))[0]
-            self.off_rows = tuple(tuple(U_svd[:, k].tolist()) for k in range(self.rank, 3))
-        else:
-            self.off_rows = ()
-            self._build_gauge(na)
 
     @property
     def P(self):
@@ -521,29 +588,22 @@ class FaultState:
         C[..., 13] = hi
         return C, K[-1], float(rel[-1])
 
-    def _build_gauge(self, na):
+    def _build_facet_rows(self):
+        """Start warm_step's facet rows, each computed when first asked for (``_FacetRows``)."""
+        self._facet_rows = _FacetRows(_facets(self.layout, self.alive)[0], self.lo, self.hi)
+
+    def _build_gauge(self):
         """Gauge rows of Phi about its centre c = B (lo + hi) / 2 (geometry.zonotope_facets)."""
+        na = len(self.alive)
         facets = _facets(self.layout, self.alive)
+        fr = self._facet_rows
+        m = len(facets[0])
+        fr.fill(range(1, m + 1) if not fr else [f for f in range(1, m + 1) if f not in fr])
         rows = []
-        mid = [(a + b) * 0.5 for a, b in zip(self.lo, self.hi)]
-        half = [(b - a) * 0.5 for a, b in zip(self.lo, self.hi)]
-        # Symmetric bounds (mid all 0.0): every shift is a sum of +-0.0 from 0.0, so +0.0.
-        centred = not any(mid)
-        # Facet +-f's value n . tau / offset as (n, signed 1 / offset), for warm_step.
-        self._facet_rows = fr = {}
-        f = 0
-        for (n0, n1, n2), pa, apa, _ in facets[0]:
-            h = shift = 0.0
-            for a, r in zip(apa, half):
-                h += a * r
-            if not centred:
-                for p, m in zip(pa, mid):
-                    shift += p * m
-            kp, km = 1.0 / (h + shift), 1.0 / (h - shift)
-            rows += (n0, n1, n2, kp, km)
-            f += 1
-            fr[f] = (n0, n1, n2, kp)
-            fr[-f] = (n0, n1, n2, -km)
+        for f in range(1, m + 1):
+            # The facet's row as warm_step reads it, its opposite's offset unsigned (exact).
+            n0, n1, n2, kp = fr[f]
+            rows += (n0, n1, n2, kp, -fr[-f][3])
         nf = na * (na - 1) // 2
         rows += [0.0] * (5 * nf - len(rows))
         self._gauge_c = gc = tuple(rows)
