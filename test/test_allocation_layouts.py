@@ -498,7 +498,7 @@ def test_fault_state_cost_is_exposed():
 def test_a_state_builds_its_pseudoinverse_when_a_call_first_needs_it(compiled):
     """A fault estimate's state: the eq. 13 rows wait for a call, then are the reference's.
 
-    Only what is read is built (``FaultState.__getattr__``), and it is built before any call
+    Built by the first call that needs it (``FaultState._pinv_fn``), and before any call
     where a refusal may come of it (the conditioning bound fails: the SVD check), so that
     set_fault_bounds still refuses at once (the test above).
     """
@@ -509,11 +509,11 @@ def test_a_state_builds_its_pseudoinverse_when_a_call_first_needs_it(compiled):
     alloc.prepare()
     alloc.set_fault_bounds([0.9, 0.6, 0.9, 0.4, 0.75])
     st = alloc._state
-    assert '_pinv_c' not in st.__dict__ and (0,) * 5 not in st._patterns_in
+    assert st._pinv_c is None and (0,) * 5 not in st._patterns_in
     # Inside Phi_p: the weighted pseudoinverse's u (eq. 13-14), in the allocator's units.
     tau = 0.02 * np.abs(B).sum(axis=1)
     r = alloc.allocate(tau)
-    assert r.region == 'pseudoinverse' and '_pinv_c' in st.__dict__
+    assert r.region == 'pseudoinverse' and st._pinv_c is not None
     np.testing.assert_allclose(r.u, pinv_w(B, st._s_all) @ tau, atol=1e-12)
     # P reads it (and builds it on a state no call has used yet).
     fresh = HybridAllocator(B=B, u_min=u_min, fault_bounds=[0.5, 0.6, 0.9, 0.4, 0.75])
@@ -524,7 +524,7 @@ def test_a_state_builds_its_pseudoinverse_when_a_call_first_needs_it(compiled):
     B2 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 2e-4], [0.0, 0.0, 1.0, 1.0]])
     weak = HybridAllocator(B=B2, fault_bounds=[1.0, 1.0, 0.01, 1.0], compiled=compiled)
     assert weak._state.layout.max_cond * weak._state._w_ratio > solver.COND_MAX
-    assert '_pinv_c' in weak._state.__dict__
+    assert weak._state._pinv_c is not None
 
 
 def test_a_replaced_fault_state_is_freed_at_once():
@@ -1708,6 +1708,7 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
         for s in (np.ones(n), rng.uniform(0.2, 1.0, n), np.r_[0.0, rng.uniform(0.2, 1.0, n - 1)]):
             alloc.set_fault_bounds(s)
             st = alloc._state
+            st.gauge(0.0, 0.0, 0.0)             # built when a call first needs it
             want = []
             for nrm, pa, _, _ in _facets(st.layout, st.alive)[0]:
                 h = shift = 0.0
@@ -1731,7 +1732,8 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
             m = len(want) // 5
             for f in (-m, 1):
                 assert np.array_equal(_bits(again._facet_rows[f]), _bits(fr[f]))
-            assert len(again._facet_rows) == 4 and '_gauge_c' not in again.__dict__
+            assert len(again._facet_rows) == 4 and again._gauge_c is None
+            again.gauge(0.0, 0.0, 0.0)
             assert np.array_equal(_bits(again._gauge_c), _bits(st._gauge_c))
             with pytest.raises(KeyError):
                 again._facet_rows[m + 1]
@@ -1740,8 +1742,8 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
 def test_a_state_replaced_before_a_call_builds_no_pseudoinverse_and_no_gauge():
     """A fault estimate: each state certifies the warm pattern, and is gone before more.
 
-    Only what a call reads is built (``FaultState.__getattr__``): a warm call outside Phi its
-    own facet's rows. A state of rank < 3 has no gauge at all (None, never built).
+    Only what a call needs is built (``FaultState._pinv_fn``, ``_gauge_fn``): a warm call
+    outside Phi its own facet's rows. A state of rank < 3 has no gauge at all (None, never built).
     """
     rng = np.random.default_rng(4862)
     B, u_min = layout(6, rng)
@@ -1759,8 +1761,7 @@ def test_a_state_replaced_before_a_call_builds_no_pseudoinverse_and_no_gauge():
         r = alloc.allocate(tau)
         alloc.prepare()
         st = alloc._state
-        built = st.__dict__
-        assert '_pinv_c' not in built and '_gauge_c' not in built
+        assert st._pinv_c is None and st._gauge_c is None
         assert len(st._facet_rows) == 2
         # The exact optimum all the same (the independent reference, the mode's).
         ref = exact_box(tau, B, s * u_min, s, s)

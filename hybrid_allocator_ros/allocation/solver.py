@@ -301,7 +301,7 @@ class FaultState:
         self.epsilon = float(epsilon)
         self.dead = na < self.n
         self.B_rows = aset.B_rows
-        # Rank 3 (below): the gauge of Phi, built when first read (__getattr__).
+        # Rank 3 (below): the gauge of Phi, built when a call first needs it (_gauge_fn).
         self.has_gauge = False
         self.free_key = (0,) * na
         self.compiled = bool(compiled)
@@ -359,9 +359,10 @@ class FaultState:
             rows += (w, lo, hi)
         self._state_rows = tuple(rows)
         self._rows_fn = codegen.compiled('rows', na) if compiled else _rows_plain
-        # Steps 1-2 (eq. 13), the pseudoinverse, and the gauge: built when first read
-        # (__getattr__) where no refusal can come of it (rank 3, the conditioning bound above
+        # Steps 1-2 (eq. 13), the pseudoinverse: built when a call first needs it
+        # (_pinv_fn) where no refusal can come of it (rank 3, the conditioning bound above
         # passed: the scalar closed form), else now.
+        self._pinv_c = None
         if not (self.rank == 3 and layout.max_cond * self._w_ratio <= COND_MAX):
             self._build_pinv()
         self._step_fn = codegen.compiled('step', na) if compiled else codegen.step_plain
@@ -378,22 +379,36 @@ class FaultState:
         else:
             self.off_rows = ()
             self.has_gauge = True
+            # The gauge when a call first needs it (_gauge_fn); the facets' patterns, and
+            # each facet's row as warm_step reads it (_FacetRows), before that.
+            facets = _facets(layout, self.alive)
+            self._facet_rows = _FacetRows(facets[0], self.lo, self.hi)
+            self.facet_keys = facets[1]
+            self._gauge_c = None
 
-    #: What a state builds when it is first read (``__getattr__``), and the method that builds
-    #: it: a fault estimate's state is mostly replaced before any call needs either (a warm
-    #: pattern certified, ``warm_step``, needs neither the pseudoinverse nor the gauge).
-    _LAZY = {'_pinv_fn': '_build_pinv', '_pinv_c': '_build_pinv', '_P': '_build_pinv',
-             'gauge': '_build_gauge', '_gauge_fn': '_build_gauge', '_gauge_c': '_build_gauge',
-             '_facet_rows': '_build_facet_rows', 'facet_keys': '_build_gauge'}
+    # What a state builds when a call first needs it, or never: a fault estimate's state is
+    # mostly replaced before any call needs the pseudoinverse or the gauge (a warm pattern
+    # certified, warm_step, needs neither). These methods stand in for the generated
+    # functions until then (the instance attribute the build sets shadows each); a call
+    # passes the rows (None until built), read after the function. Kept on the class, not
+    # bound on the instance: a bound method there would be a reference cycle, and a replaced
+    # state would wait for the cyclic collector (tested); nor __getattr__, which would stop
+    # CPython specializing every attribute read of the class (4 times slower in 3.11).
+    def _pinv_fn(self, t0, t1, t2, tn, c):
+        """Stand in for the pseudoinverse function until its rows are built (``_build_pinv``)."""
+        if self._pinv_c is None:
+            self._build_pinv()
+        return self.__dict__['_pinv_fn'](t0, t1, t2, tn, self._pinv_c)
 
-    def __getattr__(self, name):
-        """Build a ``_LAZY`` attribute when it is first read (only then is this called)."""
-        build = self._LAZY.get(name)
-        # A state of rank < 3 has no gauge: gauge and _gauge_fn are None, the rest absent.
-        if build is None or (build != '_build_pinv' and self.__dict__.get('rank') != 3):
-            raise AttributeError(f'{type(self).__name__!r} object has no attribute {name!r}')
-        getattr(self, build)()
-        return self.__dict__[name]
+    def _gauge_fn(self, t0, t1, t2, c):
+        """Stand in for the gauge function until its rows are built (``_build_gauge``)."""
+        if self._gauge_c is None:
+            self._build_gauge()
+        return self.__dict__['_gauge_fn'](t0, t1, t2, self._gauge_c)
+
+    def gauge(self, t0, t1, t2):
+        """Return (gauge of tau, its facet) (``codegen`` 'gauge'; None at rank < 3)."""
+        return self._gauge_fn(t0, t1, t2, self._gauge_c)
 
     def _build_pinv(self):
         """Compute the pseudoinverse step's rows (eq. 13): the all-free pattern's closed form."""
@@ -425,6 +440,8 @@ class FaultState:
     @property
     def P(self):
         """Return the weighted pseudoinverse (eq. 13) over the alive thrusters, normalised rows."""
+        if self._pinv_c is None:
+            self._build_pinv()
         return np.array(self._P, dtype=float).reshape(len(self.alive), 3)
 
     @property
@@ -588,10 +605,6 @@ class FaultState:
         C[..., 13] = hi
         return C, K[-1], float(rel[-1])
 
-    def _build_facet_rows(self):
-        """Start warm_step's facet rows, each computed when first asked for (``_FacetRows``)."""
-        self._facet_rows = _FacetRows(_facets(self.layout, self.alive)[0], self.lo, self.hi)
-
     def _build_gauge(self):
         """Gauge rows of Phi about its centre c = B (lo + hi) / 2 (geometry.zonotope_facets)."""
         na = len(self.alive)
@@ -606,11 +619,8 @@ class FaultState:
             rows += (n0, n1, n2, kp, -fr[-f][3])
         nf = na * (na - 1) // 2
         rows += [0.0] * (5 * nf - len(rows))
-        self._gauge_c = gc = tuple(rows)
-        self._gauge_fn = fn = codegen.compiled('gauge', nf) if self.compiled else \
-            codegen.gauge_plain
-        self.gauge = lambda t0, t1, t2: fn(t0, t1, t2, gc)
-        self.facet_keys = facets[1]
+        self._gauge_c = tuple(rows)
+        self._gauge_fn = codegen.compiled('gauge', nf) if self.compiled else codegen.gauge_plain
 
     # -- per call ----------------------------------------------------------------------------
     def pseudoinverse(self, t0, t1, t2, tn):
