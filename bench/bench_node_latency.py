@@ -25,7 +25,9 @@ changes no state, so node − node0 is what the messages alone cost it (wake-ups
 the parse, the echo; "faults behind" then means nothing: any message's state reproduces an
 answer). ``--fault-drift D`` makes the stream an efficiency estimate: each message moves every
 s_i of the one before by a normal step of deviation D (kept in [0.3, 1]), where fresh s_i
-every message are the worst case. ``--smooth`` sends the commands in order along a closed
+every message are the worst case (several states in a row then often give the same
+setpoints: "faults behind" counts from the earliest that reproduces an answer, an upper
+bound). ``--smooth`` sends the commands in order along a closed
 curve through all three regions, as a controller's wrench moves, where the drawn ones jump
 (the allocator's saturation pattern then mostly stays from one wrench to the next; with a
 drifting estimate that is what a fault estimate costs on a vehicle). The relay has no fault
