@@ -6,6 +6,8 @@ stage 2, scipy's LP for Phi and the scaling), never from the package's solver.
 
 import gc
 import itertools
+import threading
+import time
 import weakref
 import zlib
 
@@ -525,6 +527,43 @@ def test_a_state_builds_its_pseudoinverse_when_a_call_first_needs_it(compiled):
     weak = HybridAllocator(B=B2, fault_bounds=[1.0, 1.0, 0.01, 1.0], compiled=compiled)
     assert weak._state.layout.max_cond * weak._state._w_ratio > solver.COND_MAX
     assert weak._state._pinv_c is not None
+
+
+def test_two_threads_sharing_a_fresh_state_each_find_a_function_with_its_rows(monkeypatch):
+    """with_options shares the state: one thread's lazy build must not fail another's call.
+
+    The build is slowed in thread A between its rows and its function (``codegen.compiled``);
+    thread B's call comes meanwhile. Both answers are those of an allocator of their own.
+    """
+    real = codegen.compiled
+
+    def slow(kind, n):
+        if kind in ('pseudoinverse', 'gauge') and threading.current_thread().name == 'A':
+            time.sleep(0.2)
+        return real(kind, n)
+    monkeypatch.setattr(codegen, 'compiled', slow)
+    B = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0], [1.0, -1.0, 1.0, -1.0]])
+    s = [1.0, 0.8, 1.0, 1.0]
+    a = HybridAllocator(B=B, fault_bounds=s, warm_start=False)
+    b = a.with_options(1e-9, 20, 'least_squares', False)
+    assert b._state is a._state and a._state._pinv_c is None and a._state._gauge_c is None
+    tau = [0.1, 0.05, 0.02]
+    got = {}
+
+    def run(alloc):
+        try:
+            got[threading.current_thread().name] = alloc.allocate(tau).setpoints.tolist()
+        except Exception as exc:  # noqa: B902 - what the test reports
+            got[threading.current_thread().name] = exc
+    ta = threading.Thread(target=run, args=(a,), name='A')
+    ta.start()
+    time.sleep(0.05)
+    tb = threading.Thread(target=run, args=(b,), name='B')
+    tb.start()
+    ta.join()
+    tb.join()
+    want = HybridAllocator(B=B, fault_bounds=s).allocate(tau).setpoints.tolist()
+    assert got == {'A': want, 'B': want}
 
 
 def test_a_replaced_fault_state_is_freed_at_once():
@@ -1735,8 +1774,9 @@ def test_gauge_offsets_are_the_general_formula_s_bits(n):
             assert len(again._facet_rows) == 4 and again._gauge_c is None
             again.gauge(0.0, 0.0, 0.0)
             assert np.array_equal(_bits(again._gauge_c), _bits(st._gauge_c))
-            with pytest.raises(KeyError):
-                again._facet_rows[m + 1]
+            for f in (0, m + 1, -m - 1):
+                with pytest.raises(KeyError):
+                    again._facet_rows[f]
 
 
 def test_a_state_replaced_before_a_call_builds_no_pseudoinverse_and_no_gauge():

@@ -389,22 +389,29 @@ class FaultState:
     # What a state builds when a call first needs it, or never: a fault estimate's state is
     # mostly replaced before any call needs the pseudoinverse or the gauge (a warm pattern
     # certified, warm_step, needs neither). These methods stand in for the generated
-    # functions until then (the instance attribute the build sets shadows each); a call
-    # passes the rows (None until built), read after the function. Kept on the class, not
-    # bound on the instance: a bound method there would be a reference cycle, and a replaced
-    # state would wait for the cyclic collector (tested); nor __getattr__, which would stop
-    # CPython specializing every attribute read of the class (4 times slower in 3.11).
+    # functions until then (the instance attribute the build sets shadows each). A call
+    # passes the rows (None until built), read after the function; a build sets the rows
+    # before the function, so whoever finds the function finds its rows, and a stand-in
+    # asks for the function too (another thread may be between the two: with_options).
+    # Kept on the class, not bound on the instance: a bound method there would be a
+    # reference cycle, and a replaced state would wait for the cyclic collector (tested);
+    # nor __getattr__, which would stop CPython specializing every attribute read of the
+    # class (4 times slower in 3.11).
     def _pinv_fn(self, t0, t1, t2, tn, c):
         """Stand in for the pseudoinverse function until its rows are built (``_build_pinv``)."""
-        if self._pinv_c is None:
+        fn = self.__dict__.get('_pinv_fn')
+        if fn is None:
             self._build_pinv()
-        return self.__dict__['_pinv_fn'](t0, t1, t2, tn, self._pinv_c)
+            fn = self.__dict__['_pinv_fn']
+        return fn(t0, t1, t2, tn, self._pinv_c)
 
     def _gauge_fn(self, t0, t1, t2, c):
         """Stand in for the gauge function until its rows are built (``_build_gauge``)."""
-        if self._gauge_c is None:
+        fn = self.__dict__.get('_gauge_fn')
+        if fn is None:
             self._build_gauge()
-        return self.__dict__['_gauge_fn'](t0, t1, t2, self._gauge_c)
+            fn = self.__dict__['_gauge_fn']
+        return fn(t0, t1, t2, self._gauge_c)
 
     def gauge(self, t0, t1, t2):
         """Return (gauge of tau, its facet) (``codegen`` 'gauge'; None at rank < 3)."""
@@ -440,7 +447,7 @@ class FaultState:
     @property
     def P(self):
         """Return the weighted pseudoinverse (eq. 13) over the alive thrusters, normalised rows."""
-        if self._pinv_c is None:
+        if '_pinv_fn' not in self.__dict__:
             self._build_pinv()
         return np.array(self._P, dtype=float).reshape(len(self.alive), 3)
 
