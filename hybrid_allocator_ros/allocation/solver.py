@@ -414,7 +414,7 @@ class FaultState:
         return fn(t0, t1, t2, self._gauge_c)
 
     def gauge(self, t0, t1, t2):
-        """Return (gauge of tau, its facet) (``codegen`` 'gauge'; None at rank < 3)."""
+        """Return (gauge of tau, its facet) (``codegen`` 'gauge'); a state of rank < 3 has None."""
         return self._gauge_fn(t0, t1, t2, self._gauge_c)
 
     def _build_pinv(self):
