@@ -22,6 +22,7 @@ and its idle state), not this code: that factor multiplies a fault state's cost 
 import argparse
 import copy
 import gc
+import itertools
 import os
 import sys
 import time
@@ -85,7 +86,7 @@ def pause_table(pauses, repeats):
                 for i in range(8 * n)]
         base = None
         for pause in pauses:
-            it = iter(range(10 ** 9))
+            it = itertools.count()
 
             def fault_message():
                 j = next(it) % repeats

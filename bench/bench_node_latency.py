@@ -27,12 +27,11 @@ answer). ``--fault-drift D`` makes the stream an efficiency estimate: each messa
 s_i of the one before by a normal step of deviation D (kept in [0.3, 1]), where fresh s_i
 every message are the worst case (several states in a row then often give the same
 setpoints: "faults behind" counts from the earliest that reproduces an answer, an upper
-bound). ``--smooth`` sends the commands in order along a closed
-curve through all three regions, as a controller's wrench moves, where the drawn ones jump
-(the allocator's saturation pattern then mostly stays from one wrench to the next; with a
-drifting estimate that is what a fault estimate costs on a vehicle). The relay has no fault
-input and
-ignores them; a third row, node0, is the same node process in slices of their own with the
+bound). ``--smooth`` sends the commands in order along a closed curve through all three
+regions, as a controller's wrench moves, where the drawn ones jump (the allocator's
+saturation pattern then mostly stays from one wrench to the next; with a drifting estimate
+that is what a fault estimate costs on a vehicle). The relay has no fault input and ignores
+them; a third row, node0, is the same node process in slices of their own with the
 stream paused (the last state stays in force), the baseline of what the stream costs it,
 printed in % of a core (issue 9's target: < 5 % at 100 Hz) and as a share of the relay's
 CPU at the same rate (which scales with the machine as the stream's does). Per
@@ -62,6 +61,7 @@ latency, from the earliest send, is an upper bound).
 import argparse
 import bisect
 from collections import OrderedDict
+import itertools
 import json
 import math
 import os
@@ -152,13 +152,10 @@ def command_table(k, seed=7, smooth=False):
     rng = np.random.default_rng(seed)
     alloc = HybridAllocator()
     taus, seen_node, seen_relay, regions = [], set(), set(), {}
-    curve = smooth_curve(k) if smooth else None
-    while len(taus) < k:
-        if curve is None:
-            tau = rng.uniform(-1.0, 1.0, 3)
-        elif curve:
-            tau = curve.pop(0)
-        else:
+    candidates = smooth_curve(k) if smooth else \
+        (rng.uniform(-1.0, 1.0, 3) for _ in itertools.count())
+    for tau in candidates:
+        if len(taus) == k:
             break
         r = alloc.allocate(tau)
         a = tuple(r.setpoints.tolist())
@@ -700,10 +697,7 @@ def main(argv=None):
     else:
         domain_id = PrivateDomain().acquire().domain_id
     node_domain = PrivateDomain(avoid=str(domain_id)).acquire().domain_id
-    try:
-        taus, regions = command_table(args.commands, smooth=args.smooth)
-    except ValueError as exc:
-        parser.error(str(exc))
+    taus, regions = command_table(args.commands, smooth=args.smooth)
     relay_answers = [tuple(relay_setpoints(t).tolist()) for t in taus]
     fr = args.fault_rate
     print(f'{len(taus)} commands{" along a curve" if args.smooth else ""}, allocator regions '

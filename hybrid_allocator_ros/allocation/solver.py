@@ -618,7 +618,7 @@ class FaultState:
         facets = _facets(self.layout, self.alive)
         fr = self._facet_rows
         m = len(facets[0])
-        fr.fill(range(1, m + 1) if not fr else [f for f in range(1, m + 1) if f not in fr])
+        fr.fill([f for f in range(1, m + 1) if f not in fr])
         rows = []
         for f in range(1, m + 1):
             # The facet's row as warm_step reads it, its opposite's offset unsigned (exact).
