@@ -757,7 +757,7 @@ def main(argv=None):
               f'CPU x{node["cpu_percent"] / max(relay["cpu_percent"], 1e-9):.2f}, '
               f'drops {node["drops"]} vs {relay["drops"]}')
     if fr:
-        ok = fault_report(args.rates, results, diags, fr) and ok
+        ok = fault_report(args.rates, results, diags, fr, same=args.fault_same) and ok
     if args.json:
         with open(args.json, 'w') as f:
             json.dump({'results': results, 'diagnostics': {str(k): v for k, v in diags.items()}}
@@ -765,8 +765,12 @@ def main(argv=None):
     return 0 if ok else 1
 
 
-def fault_report(rates, results, diags, fault_rate):
-    """Print what the fault stream costs the node (node against node0) and its diagnostics."""
+def fault_report(rates, results, diags, fault_rate, same=False):
+    """Print what the fault stream costs the node (node against node0) and its diagnostics.
+
+    ``same`` (--fault-same): every message's state reproduces every answer, so no count of
+    faults behind is printed.
+    """
     print(f'\nfault stream at {fault_rate:g} Hz: node (stream on) / node0 (paused), same process:')
     ok = True
     for rate in rates:
@@ -790,7 +794,8 @@ def fault_report(rates, results, diags, fault_rate):
             ok = False
         else:
             line += (f', p50 x{node["p50_ms"] / node0["p50_ms"]:.2f}, '
-                     f'p99 x{node["p99_ms"] / node0["p99_ms"]:.2f}, faults behind at a wrench '
+                     f'p99 x{node["p99_ms"] / node0["p99_ms"]:.2f}, faults behind at a wrench ')
+            line += ('not counted (one state)' if same else
                      f'p99 {node["faults_behind_p99"]:g} max {node["faults_behind_max"]}')
         line += f', drops {node["drops"]} vs {node0["drops"]}'
         if node['drops'] or node0['drops']:

@@ -232,3 +232,14 @@ def test_the_fault_cpu_verdict(cost, drops, verdict, ok, capsys):
     out = capsys.readouterr().out
     assert f'({verdict} issue 9' in out
     assert f'{cost / 10.0:.2f} of the relay' in out
+
+
+@pytest.mark.parametrize('same', [False, True])
+def test_faults_behind_is_not_counted_with_one_state(same, capsys):
+    """--fault-same: any message's state reproduces every answer, so no count is printed."""
+    rows = _rows(3.0)
+    rows[1].update(faults_behind_p99=2078.0, faults_behind_max=2098)
+    bench.fault_report([100.0], rows, {100.0: DIAG}, 100.0, same=same)
+    out = capsys.readouterr().out
+    assert ('p99 2078 max 2098' in out) is not same
+    assert ('faults behind at a wrench not counted (one state)' in out) is same
