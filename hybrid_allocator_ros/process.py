@@ -261,8 +261,9 @@ def signals_as_exceptions(signals=(signal.SIGTERM, signal.SIGHUP)):
     """Within the block, the given signals raise Terminated in the main thread.
 
     The default action of SIGTERM and SIGHUP ends the process at once: no finally-block runs, so
-    partial output, logs and child nodes would be left behind. Outside the main thread (where
-    Python cannot install handlers) this is a no-op. The previous handlers are restored after.
+    partial output, logs and child nodes would be left behind. A signal the process was told
+    to ignore (``nohup`` ignores SIGHUP) stays ignored. Outside the main thread (where Python
+    cannot install handlers) this is a no-op. The previous handlers are restored after.
     """
     def handler(signum, _frame):
         raise Terminated(signum)
@@ -270,6 +271,8 @@ def signals_as_exceptions(signals=(signal.SIGTERM, signal.SIGHUP)):
     previous = {}
     try:
         for sig in signals:
+            if signal.getsignal(sig) == signal.SIG_IGN:
+                continue
             try:
                 previous[sig] = signal.signal(sig, handler)
             except ValueError:   # not the main thread

@@ -164,7 +164,16 @@ def test_a_running_node_marks_its_domain_in_use(private_domain, lock_dir, tmp_pa
             PrivateDomain(avoid='', wait=0.0, domains=[domain]).acquire()
 
 
-def test_signals_as_exceptions_runs_finally_blocks():
+@pytest.fixture
+def default_signals():
+    """SIGTERM and SIGHUP at their default action for the test (a runner may ignore SIGHUP)."""
+    saved = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    yield
+    for sig, old in saved.items():
+        signal.signal(sig, old)
+
+
+def test_signals_as_exceptions_runs_finally_blocks(default_signals):
     cleaned = []
     with pytest.raises(Terminated) as info:
         with signals_as_exceptions():
@@ -177,6 +186,18 @@ def test_signals_as_exceptions_runs_finally_blocks():
     assert isinstance(info.value, BaseException) and not isinstance(info.value, Exception)
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
     assert signal.getsignal(signal.SIGHUP) == signal.SIG_DFL
+
+
+def test_signals_as_exceptions_leaves_an_ignored_signal_ignored(default_signals):
+    """Under nohup (SIGHUP ignored) a hangup must not end the tool: it stays ignored."""
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    with signals_as_exceptions():
+        assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, signal.SIG_IGN)
+        os.kill(os.getpid(), signal.SIGHUP)
+        time.sleep(0.05)
+    assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
 
 
 def test_conftest_domain_comes_from_process():
