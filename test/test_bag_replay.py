@@ -13,6 +13,7 @@ from hybrid_allocator_ros.bag import bagio, compare, lockstep, replay, scenarios
 from hybrid_allocator_ros.bag.bagio import FLOAT64_ARRAY, INT16_ARRAY, WRENCH
 from hybrid_allocator_ros.bag.reader import open_input_bag
 from hybrid_allocator_ros.process import find_executable, NodeProcess, ros_environment
+from process_util import default_signals, STOP_SIGNALS
 import pytest
 import yaml
 
@@ -583,7 +584,7 @@ def test_stopped_node_is_detected_at_once_and_leaves_no_output(tmp_path, capsys,
     assert not nodes[0].running()
 
 
-@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize('sig', STOP_SIGNALS)
 def test_signal_removes_everything_the_run_created(tmp_path, sig):
     # A paced replay (--rate 1, 30 s of bag) interrupted after its node has started: exit 130,
     # the node stopped, no partial output beside OUTPUT_BAG, no node log in $TMPDIR.
@@ -596,7 +597,8 @@ def test_signal_removes_everything_the_run_created(tmp_path, sig):
         [sys.executable, '-m', 'hybrid_allocator_ros.bag.replay',
          str(DATA / 'arc_ht1_off' / 'input'), '--output', str(out_dir / 'out'), '--rate', '1',
          '--json', str(out_dir / 'r.json')],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=default_signals)
     node_pid = None
     deadline = time.monotonic() + 30
     while node_pid is None and time.monotonic() < deadline and proc.poll() is None:

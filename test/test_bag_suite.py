@@ -18,7 +18,7 @@ import time
 
 from hybrid_allocator_ros.bag import suite
 from hybrid_allocator_ros.process import find_executable
-from process_util import alive
+from process_util import alive, default_signals, STOP_SIGNALS
 import pytest
 
 DATA = Path(__file__).parent / 'data'
@@ -353,7 +353,7 @@ def test_a_manifest_error_names_the_line(tmp_path, stand_in, text, line, words):
     assert f'{manifest}:{line}:' in res.stderr and words in res.stderr, res.stderr
 
 
-@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+@pytest.mark.parametrize('sig', STOP_SIGNALS)
 def test_a_signal_stops_every_running_case_and_exits_130(tmp_path, stand_in, sig):
     marks = [tmp_path / f'hang{k}' for k in range(2)]
     for k, mark in enumerate(marks):
@@ -361,7 +361,8 @@ def test_a_signal_stops_every_running_case_and_exits_130(tmp_path, stand_in, sig
     proc = subprocess.Popen([sys.executable, '-m', 'hybrid_allocator_ros.bag.suite',
                              str(tmp_path / 'bags'), '--replay-bag', stand_in, '--jobs', '2',
                              '--json', str(tmp_path / 'r.json')],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
     deadline = time.monotonic() + 60
     while not all(Path(f'{m}.pid').exists() for m in marks) and time.monotonic() < deadline:
         time.sleep(0.05)

@@ -11,6 +11,7 @@ import zlib
 
 from hybrid_allocator_ros.bag import bagio
 from hybrid_allocator_ros.bag.bagio import AtomicBagWriter, BagError
+from process_util import default_signals, STOP_SIGNALS
 import pytest
 
 WRENCH_RAW = bagio.serialize(bagio.make_wrench(1.0, -2.0, 0.5), bagio.WRENCH)
@@ -190,12 +191,13 @@ with signals_as_exceptions():
 
 def _start_writer(out):
     proc = subprocess.Popen([sys.executable, '-c', WRITER, str(out)], stdout=subprocess.PIPE,
-                            text=True, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+                            text=True, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)),
+                            preexec_fn=default_signals)
     assert proc.stdout.readline().strip() == 'writing'
     return proc
 
 
-@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+@pytest.mark.parametrize('sig', STOP_SIGNALS)
 def test_a_signal_leaves_no_partial_output(tmp_path, sig):
     proc = _start_writer(tmp_path / 'out')
     assert len(_partials(tmp_path)) == 1

@@ -165,7 +165,7 @@ def test_a_running_node_marks_its_domain_in_use(private_domain, lock_dir, tmp_pa
 
 
 @pytest.fixture
-def default_signals():
+def signals_at_default():
     """SIGTERM and SIGHUP at their default action for the test (a runner may ignore SIGHUP)."""
     saved = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGTERM, signal.SIGHUP)}
     yield
@@ -173,7 +173,7 @@ def default_signals():
         signal.signal(sig, old)
 
 
-def test_signals_as_exceptions_runs_finally_blocks(default_signals):
+def test_signals_as_exceptions_runs_finally_blocks(signals_at_default):
     cleaned = []
     with pytest.raises(Terminated) as info:
         with signals_as_exceptions():
@@ -188,7 +188,7 @@ def test_signals_as_exceptions_runs_finally_blocks(default_signals):
     assert signal.getsignal(signal.SIGHUP) == signal.SIG_DFL
 
 
-def test_signals_as_exceptions_leaves_an_ignored_signal_ignored(default_signals):
+def test_signals_as_exceptions_leaves_an_ignored_signal_ignored(signals_at_default):
     """Under nohup (SIGHUP ignored) a hangup must not end the tool: it stays ignored."""
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     with signals_as_exceptions():
