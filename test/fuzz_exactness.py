@@ -21,7 +21,7 @@ by default, 60,000 calls in about 5 minutes). A call off by more than ``OFF`` is
 ``reference_worse`` when its residual is smaller than the reference's beyond round-off (BVLS
 can stop short), ``tied`` when the two residuals are within round-off and u is no worse in
 one of the two stages (which pattern is the optimum is then beyond double precision), else
-``off``, and listed; a call whose reference is not finite (BVLS can fail) is
+``off``; each is listed; a call whose reference is not finite (BVLS can fail) is
 ``reference_failed``, listed and not checked; ``hinted`` counts the 'ahead' calls whose
 pattern the hint named, ``carried`` the 'carried' calls whose re-warm kept the pattern of the
 call before (both checked like any other). Exit codes: 0 no call off; 1 a call off; 2 an
@@ -174,6 +174,8 @@ def _check(seed, mode, warm, c, result, ref, counts, out, quantise):
     in_box = np.all(u >= c['s'] * c['lo'] - 1e-12) and np.all(u <= c['s'] * c['hi'] + 1e-12)
     if in_box and j_u < j_ref - tie:
         counts['reference_worse'] += 1
+        out(f'seed {seed} {mode} warm={warm}: the reference is worse, u off by {err:.2e} of '
+            f"the span, residual {j_u:.3e} against the reference's {j_ref:.3e}")
         return
     alive = c['s'] > 0
     w = weights(c['s'][alive])
@@ -183,6 +185,8 @@ def _check(seed, mode, warm, c, result, ref, counts, out, quantise):
         # which pattern is the optimum is beyond double precision (README, "What is
         # guaranteed").
         counts['tied'] += 1
+        out(f'seed {seed} {mode} warm={warm}: tied, u off by {err:.2e} of the span, residual '
+            f"{j_u:.3e} against the reference's {j_ref:.3e}")
         return
     counts['off'] += 1
     out(f'seed {seed} {mode} warm={warm}: u off by {err:.2e} of the span, '

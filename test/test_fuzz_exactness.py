@@ -73,9 +73,13 @@ def test_a_reference_that_stops_short_is_counted_apart():
     worse[j] += 1e-3 * (hi[j] - lo[j])
     result = types.SimpleNamespace(u=ref, setpoints=_quantise(worse))
     counts = {'off': 0, 'reference_worse': 0, 'tied': 0, 'setpoints_off': 0}
-    fuzz_exactness._check(3, 'least_squares', True, c, result, worse, counts, print,
+    lines = []
+    fuzz_exactness._check(3, 'least_squares', True, c, result, worse, counts, lines.append,
                           _quantise)
     assert counts == {'off': 0, 'reference_worse': 1, 'tied': 0, 'setpoints_off': 0}
+    # Listed, as every call off the reference is, to be looked at.
+    assert len(lines) == 1 and 'seed 3 least_squares' in lines[0]
+    assert 'the reference is worse' in lines[0]
 
 
 def test_a_failed_reference_is_counted_and_checks_nothing(monkeypatch):
